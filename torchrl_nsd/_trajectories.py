@@ -26,7 +26,8 @@ def first_episode_mask(done: torch.Tensor) -> torch.Tensor:
     """Boolean mask of the steps up to and including the first ``done`` of each row.
 
     Args:
-        done: boolean tensor of shape ``[..., T]`` (a trailing singleton dim is allowed).
+        done: boolean tensor of shape ``[..., T]`` (squeeze any trailing singleton
+            dimension first: :func:`valid_step_mask` does).
 
     Returns:
         A boolean tensor of shape ``[..., T]``.
@@ -36,8 +37,6 @@ def first_episode_mask(done: torch.Tensor) -> torch.Tensor:
         tensor([[ True,  True, False],
                 [ True,  True,  True]])
     """
-    if done.ndim >= 2 and done.shape[-1] == 1:
-        done = done.squeeze(-1)
     done = done.to(torch.long)
     # a step is valid iff no done happened strictly before it
     return (done.cumsum(-1) - done) == 0

@@ -76,5 +76,5 @@ def check_same_shape(name_a: str, a: torch.Tensor, name_b: str, b: torch.Tensor)
 def check_choice(name: str, value, choices) -> str:
     """``value`` must be one of ``choices``."""
     if value not in choices:
-        raise ValueError(f"{name} must be one of {sorted(choices)}, got {value!r}")
+        raise ValueError(f"{name} must be one of {sorted(map(repr, choices))}, got {value!r}")
     return value

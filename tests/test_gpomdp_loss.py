@@ -1,0 +1,390 @@
+"""Tests of :class:`torchrl_nsd.objectives.GPOMDPLoss` against hand-computed G(PO)MDP estimates."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.modules import MLP, NormalParamExtractor, ProbabilisticActor, TanhNormal
+from torchrl.objectives.value.functional import reward2go
+
+from torchrl_nsd.objectives import GPOMDPLoss, reverse_cumsum
+
+SIGMA = 0.7
+
+
+class _LinearGaussian(torch.nn.Module):
+    """pi(a|s) = N(a; w.s, SIGMA^2): the score is (a - w.s) s / SIGMA^2."""
+
+    def __init__(self, weight: torch.Tensor):
+        super().__init__()
+        self.weight = torch.nn.Parameter(weight.clone())
+
+    def forward(self, obs):
+        loc = (obs * self.weight).sum(-1, keepdim=True)
+        return loc, torch.full_like(loc, SIGMA)
+
+
+def _linear_gaussian_actor(weight: torch.Tensor) -> tuple[ProbabilisticActor, _LinearGaussian]:
+    net = _LinearGaussian(weight)
+    module = TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"])
+    actor = ProbabilisticActor(
+        module, in_keys=["loc", "scale"], distribution_class=torch.distributions.Normal
+    )
+    return actor, net
+
+
+def _batch(obs, action, reward, done, mask=None) -> TensorDict:
+    n, t = reward.shape[:2]
+    data = TensorDict(
+        {
+            "observation": obs,
+            "action": action,
+            "next": {"reward": reward, "done": done, "terminated": done.clone()},
+        },
+        [n, t],
+    )
+    if mask is not None:
+        data["collector", "mask"] = mask
+    return data
+
+
+def _random_batch(n=3, t=4, d=2, seed=0, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(n, t, d, generator=g, dtype=dtype)
+    action = torch.randn(n, t, 1, generator=g, dtype=dtype)
+    reward = torch.randn(n, t, 1, generator=g, dtype=dtype)
+    done = torch.zeros(n, t, 1, dtype=torch.bool)
+    done[1, 1] = True  # row 1 ends at t=1: steps 2, 3 are padding
+    done[:, -1] = True
+    return obs, action, reward, done
+
+
+def _hand_gpomdp(weight, obs, action, reward, done, gamma, baseline, mask=None):
+    """Eq. 2 with the G(PO)MDP g(tau_j), written with explicit loops and analytic scores."""
+    n, t_max = reward.shape[:2]
+    valid = torch.ones(n, t_max, dtype=torch.bool)
+    for j in range(n):
+        ended = False
+        for t in range(t_max):
+            valid[j, t] = not ended and (mask is None or bool(mask[j, t]))
+            ended = ended or bool(done[j, t])
+    x = torch.zeros(n, t_max, dtype=reward.dtype)
+    for j in range(n):
+        for t in range(t_max):
+            if valid[j, t]:
+                x[j, t] = gamma**t * reward[j, t, 0]
+    b = torch.zeros(t_max, dtype=reward.dtype)
+    if baseline is not None:
+        for t in range(t_max):
+            rows = [j for j in range(n) if valid[j, t]]
+            if rows:
+                b[t] = sum(x[j, t] for j in rows) / len(rows)
+    grad = torch.zeros_like(weight)
+    n_traj = 0
+    for j in range(n):
+        n_traj += bool(valid[j].any())
+        cum_score = torch.zeros_like(weight)
+        for t in range(t_max):
+            if not valid[j, t]:
+                continue
+            s = obs[j, t]
+            cum_score = cum_score + (action[j, t, 0] - weight @ s) * s / SIGMA**2
+            grad = grad + cum_score * (x[j, t] - b[t])
+    return grad / n_traj
+
+
+def _loss_grad(loss, data, net):
+    net.zero_grad()
+    out = loss(data)
+    out["loss_objective"].backward()
+    return -net.weight.grad.clone(), out
+
+
+class TestAnalyticGradient:
+    @pytest.mark.parametrize("baseline", [None, "average"])
+    @pytest.mark.parametrize("gamma", [0.9, 1.0, 0.0])
+    def test_matches_hand_computed_gpomdp(self, baseline, gamma):
+        weight = torch.tensor([0.3, -0.5], dtype=torch.float64)
+        obs, action, reward, done = _random_batch()
+        actor, net = _linear_gaussian_actor(weight)
+        loss = GPOMDPLoss(actor, gamma=gamma, baseline=baseline)
+        got, _ = _loss_grad(loss, _batch(obs, action, reward, done), net)
+        want = _hand_gpomdp(weight, obs, action, reward, done, gamma, baseline)
+        torch.testing.assert_close(got, want)
+
+    def test_collector_mask_and_padding_are_ignored(self):
+        weight = torch.tensor([0.3, -0.5], dtype=torch.float64)
+        obs, action, reward, done = _random_batch(n=4, t=5)
+        mask = torch.ones(4, 5, 1, dtype=torch.bool)
+        mask[2, 3:] = False
+        actor, net = _linear_gaussian_actor(weight)
+        loss = GPOMDPLoss(actor, gamma=0.95)
+        got, out = _loss_grad(loss, _batch(obs, action, reward, done, mask), net)
+        want = _hand_gpomdp(weight, obs, action, reward, done, 0.95, "average", mask=mask)
+        torch.testing.assert_close(got, want)
+        # garbage rewards and actions in padded steps change nothing
+        reward2, action2 = reward.clone(), action.clone()
+        reward2[1, 2:] = float("nan")
+        reward2[2, 3:] = 1e6
+        action2[1, 2:] = 1e3
+        got2, out2 = _loss_grad(loss, _batch(obs, action2, reward2, done, mask), net)
+        torch.testing.assert_close(got2, got)
+        torch.testing.assert_close(out2["loss_objective"], out["loss_objective"])
+        assert out["mean_episode_length"] == (5 + 2 + 3 + 5) / 4
+
+    def test_non_functional_and_scheduled_gamma(self):
+        weight = torch.tensor([0.3, -0.5], dtype=torch.float64)
+        obs, action, reward, done = _random_batch()
+        actor, net = _linear_gaussian_actor(weight)
+        loss = GPOMDPLoss(actor, gamma=0.5, functional=False)
+        loss.gamma = 0.9  # schedulable buffer, updated in place
+        got, _ = _loss_grad(loss, _batch(obs, action, reward, done), net)
+        want = _hand_gpomdp(weight, obs, action, reward, done, 0.9, "average")
+        torch.testing.assert_close(got, want)
+
+    def test_reward_without_trailing_dim(self):
+        weight = torch.tensor([0.3, -0.5], dtype=torch.float64)
+        obs, action, reward, done = _random_batch()
+        actor, _ = _linear_gaussian_actor(weight)
+        loss = GPOMDPLoss(actor)
+        a = loss(_batch(obs, action, reward, done))
+        b = loss(_batch(obs, action, reward.squeeze(-1), done.squeeze(-1)))
+        torch.testing.assert_close(a["loss_objective"], b["loss_objective"])
+
+    def test_reductions(self):
+        weight = torch.tensor([0.3, -0.5], dtype=torch.float64)
+        data = _batch(*_random_batch())
+        actor, _ = _linear_gaussian_actor(weight)
+        mean = GPOMDPLoss(actor)(data)["loss_objective"]
+        total = GPOMDPLoss(actor, reduction="sum")(data)["loss_objective"]
+        per_traj = GPOMDPLoss(actor, reduction="none")(data)["loss_objective"]
+        assert per_traj.shape == (3,)
+        torch.testing.assert_close(total, per_traj.sum())
+        torch.testing.assert_close(mean, per_traj.mean())
+
+
+class TestDiscounting:
+    def test_gamma_t_from_trajectory_start(self):
+        # one-hot time features: dw_t isolates the weight of log pi(a_t | s_t)
+        gamma, t_max = 0.5, 4
+        weight = torch.zeros(t_max, dtype=torch.float64)
+        obs = torch.eye(t_max, dtype=torch.float64).unsqueeze(0)
+        action = torch.ones(1, t_max, 1, dtype=torch.float64)
+        reward = torch.zeros(1, t_max, 1, dtype=torch.float64)
+        reward[0, 2] = 1.0  # single reward at t=2
+        done = torch.zeros(1, t_max, 1, dtype=torch.bool)
+        actor, net = _linear_gaussian_actor(weight)
+        loss = GPOMDPLoss(actor, gamma=gamma, baseline=None)
+        grad, out = _loss_grad(loss, _batch(obs, action, reward, done), net)
+        step_weight = grad * SIGMA**2  # score_t = (1 - 0) e_t / SIGMA^2
+        # G(PO)MDP: every action up to t=2 is credited gamma^2 r_2; later actions 0
+        want = torch.tensor([gamma**2, gamma**2, gamma**2, 0.0], dtype=torch.float64)
+        torch.testing.assert_close(step_weight, want)
+        # the gamma^(t'-t) reward-to-go (Reward2GoTransform) would give [g^2, g, 1, 0]
+        r2go = reward2go(reward, done, gamma, time_dim=-2).flatten()
+        assert not torch.allclose(step_weight, r2go)
+        assert out["mean_discounted_return"] == gamma**2
+        assert out["mean_return"] == 1.0
+
+    def test_reverse_cumsum_matches_torchrl_reward2go_at_gamma_one(self):
+        x = torch.randn(5, 7, dtype=torch.float64)
+        done = torch.zeros(5, 7, dtype=torch.bool)
+        done[:, -1] = True
+        torch.testing.assert_close(
+            reverse_cumsum(x), reward2go(x, done, 1.0, time_dim=-1), atol=1e-5, rtol=1e-5
+        )
+
+
+class TestBaseline:
+    def test_explicit_baseline_term(self):
+        # g_avg = g_none - 1/N sum_j sum_t S_{j,t} b_t, with S the cumulative score
+        weight = torch.tensor([0.3, -0.5], dtype=torch.float64)
+        obs, action, reward, done = _random_batch(n=4, t=5, seed=3)
+        done[:] = False
+        actor, net = _linear_gaussian_actor(weight)
+        data = _batch(obs, action, reward, done)
+        g_none, _ = _loss_grad(GPOMDPLoss(actor, gamma=0.9, baseline=None), data, net)
+        g_avg, _ = _loss_grad(GPOMDPLoss(actor, gamma=0.9, baseline="average"), data, net)
+        g_loo, _ = _loss_grad(GPOMDPLoss(actor, gamma=0.9, baseline="leave_one_out"), data, net)
+        score = (action - (obs * weight).sum(-1, keepdim=True)) * obs / SIGMA**2  # [N, T, d]
+        cum_score = score.cumsum(1)
+        x = 0.9 ** torch.arange(5, dtype=torch.float64) * reward[..., 0]
+        b = x.mean(0)
+        torch.testing.assert_close(g_avg, g_none - (cum_score * b[None, :, None]).sum((0, 1)) / 4)
+        loo = (x.sum(0, keepdim=True) - x) / 3
+        want_loo = (cum_score * (x - loo)[..., None]).sum((0, 1)) / 4
+        torch.testing.assert_close(g_loo, want_loo)
+        assert not torch.allclose(g_avg, g_none)
+
+
+@pytest.mark.slow
+class TestUnbiased:
+    """One-step bandit, r = -(a - c)^2, a ~ N(mu, SIGMA^2): grad_mu E[r] = -2 (mu - c)."""
+
+    @pytest.mark.parametrize(
+        "baseline, shrink", [(None, 1.0), ("leave_one_out", 1.0), ("average", 0.5)]
+    )
+    def test_monte_carlo(self, baseline, shrink):
+        torch.manual_seed(0)
+        mu, c, n, n_batches = 0.5, 1.5, 2, 800
+        actor, net = _linear_gaussian_actor(torch.tensor([mu], dtype=torch.float64))
+        loss = GPOMDPLoss(actor, gamma=0.99, baseline=baseline)
+        # T = 2: the bandit step, then a padding step after done
+        obs = torch.ones(n_batches, n, 2, 1, dtype=torch.float64)
+        action = mu + SIGMA * torch.randn(n_batches, n, 2, 1, dtype=torch.float64)
+        reward = -((action - c) ** 2)
+        done = torch.ones(n, 2, 1, dtype=torch.bool)
+        grads = torch.stack(
+            [
+                _loss_grad(loss, _batch(obs[i], action[i], reward[i], done), net)[0][0]
+                for i in range(n_batches)
+            ]
+        )
+        true_grad = -2 * (mu - c)
+        se = grads.std() / math.sqrt(n_batches)
+        # the batch-mean baseline contains the sample itself: E = (1 - 1/N) grad J
+        assert abs(grads.mean() - shrink * true_grad) < 4 * se
+        if shrink != 1.0:
+            assert abs(grads.mean() - true_grad) > 4 * se
+
+    def test_single_step_batch(self):
+        actor, net = _linear_gaussian_actor(torch.tensor([0.5], dtype=torch.float64))
+        obs = torch.ones(3, 1, 1, dtype=torch.float64)
+        action = torch.tensor([[[0.0]], [[1.0]], [[2.0]]], dtype=torch.float64)
+        reward = -((action - 1.5) ** 2)
+        done = torch.ones(3, 1, 1, dtype=torch.bool)
+        got, _ = _loss_grad(GPOMDPLoss(actor), _batch(obs, action, reward, done), net)
+        weight = torch.tensor([0.5], dtype=torch.float64)
+        want = _hand_gpomdp(weight, obs, action, reward, done, 0.99, "average")
+        torch.testing.assert_close(got, want)
+
+
+class TestKeysAndErrors:
+    def test_set_keys(self):
+        weight = torch.tensor([0.3, -0.5], dtype=torch.float64)
+        data = _batch(*_random_batch())
+        actor, _ = _linear_gaussian_actor(weight)
+        ref = GPOMDPLoss(actor)(data)
+        renamed = data.clone()
+        renamed["next", "my_reward"] = renamed.pop(("next", "reward"))
+        renamed["next", "my_done"] = renamed.pop(("next", "done"))
+        renamed["my_action"] = renamed.pop("action")
+        loss = GPOMDPLoss(actor)
+        loss.set_keys(reward=("next", "my_reward"), done=("next", "my_done"), action="my_action")
+        assert {("next", "my_reward"), ("next", "my_done"), "my_action"} <= set(loss.in_keys)
+        out = loss(renamed)
+        torch.testing.assert_close(out["loss_objective"], ref["loss_objective"])
+        with pytest.raises(ValueError, match="not an accepted"):
+            loss.set_keys(advantage="adv")
+
+    def test_actor_without_distribution(self):
+        module = TensorDictModule(
+            torch.nn.Linear(2, 1), in_keys=["observation"], out_keys=["action"]
+        )
+        with pytest.raises(ValueError, match="get_dist"):
+            GPOMDPLoss(module)
+
+    @pytest.mark.parametrize("gamma", [-0.1, 1.5, float("nan"), True])
+    def test_bad_gamma(self, gamma):
+        actor, _ = _linear_gaussian_actor(torch.zeros(2))
+        with pytest.raises(ValueError, match="gamma"):
+            GPOMDPLoss(actor, gamma=gamma)
+
+    @pytest.mark.parametrize("kwargs", [{"baseline": "mean"}, {"reduction": "max"}])
+    def test_bad_choices(self, kwargs):
+        actor, _ = _linear_gaussian_actor(torch.zeros(2))
+        with pytest.raises(ValueError):
+            GPOMDPLoss(actor, **kwargs)
+
+    @pytest.mark.parametrize("batch_size", [[], [6]])
+    def test_no_time_dim(self, batch_size):
+        actor, _ = _linear_gaussian_actor(torch.zeros(2))
+        data = TensorDict(
+            {
+                "observation": torch.randn(*batch_size, 2),
+                "action": torch.randn(*batch_size, 1),
+                "next": {
+                    "reward": torch.randn(*batch_size, 1),
+                    "done": torch.zeros(*batch_size, 1, dtype=torch.bool),
+                },
+            },
+            batch_size,
+        )
+        with pytest.raises(ValueError, match=r"\[N, T\]"):
+            GPOMDPLoss(actor)(data)
+
+
+def _mlp_actor(obs_dim, distribution_class, spec=None):
+    net = torch.nn.Sequential(
+        MLP(in_features=obs_dim, out_features=2, num_cells=[8, 8], activation_class=torch.nn.Tanh),
+        NormalParamExtractor(),
+    )
+    module = TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"])
+    return ProbabilisticActor(
+        module,
+        in_keys=["loc", "scale"],
+        distribution_class=distribution_class,
+        return_log_prob=True,
+        spec=spec,
+    )
+
+
+def _check_output(loss, data):
+    out = loss(data)
+    assert out.batch_size == torch.Size([])
+    assert torch.isfinite(out["loss_objective"])
+    out["loss_objective"].backward()
+    grads = [p.grad for p in loss.actor_network_params.values(True, True)]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    assert any(g.abs().sum() > 0 for g in grads)
+    for key in ("mean_return", "mean_discounted_return", "mean_episode_length", "entropy"):
+        assert not out[key].requires_grad
+        assert torch.isfinite(out[key])
+    assert [k for k in out.keys() if k.startswith("loss")] == ["loss_objective"]
+    return out
+
+
+class TestTorchRLActors:
+    @pytest.mark.parametrize("distribution_class", [torch.distributions.Normal, TanhNormal])
+    def test_mock_env_batch(self, distribution_class):
+        from torchrl.testing.mocking_classes import ContinuousActionVecMockEnv
+
+        torch.manual_seed(0)
+        env = ContinuousActionVecMockEnv()
+        obs_dim = env.observation_spec["observation"].shape[-1]
+        act_dim = env.action_spec.shape[-1]  # 7: the log-prob sums the factorised components
+        net = torch.nn.Sequential(
+            MLP(in_features=obs_dim, out_features=2 * act_dim, num_cells=[8]),
+            NormalParamExtractor(),
+        )
+        actor = ProbabilisticActor(
+            TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"]),
+            in_keys=["loc", "scale"],
+            distribution_class=distribution_class,
+            return_log_prob=True,
+            spec=env.action_spec,
+        )
+        data = torch.stack([env.rollout(6, actor, break_when_any_done=False) for _ in range(3)])
+        data["next", "done"][1, 3] = True  # row 1 ends at t=3
+        data["next", "reward"] = torch.randn_like(data["next", "reward"])  # the mock pays 0
+        assert data.batch_size == torch.Size([3, 6])
+        out = _check_output(GPOMDPLoss(actor), data)
+        assert out["mean_episode_length"] == (6 + 4 + 6) / 3
+
+    @pytest.mark.parametrize("distribution_class", [torch.distributions.Normal, TanhNormal])
+    def test_pendulum_rollouts(self, distribution_class):
+        pytest.importorskip("gymnasium")
+        from torchrl.envs import GymEnv
+
+        env = GymEnv("Pendulum-v1")
+        env.set_seed(0)
+        actor = _mlp_actor(3, distribution_class, spec=env.action_spec)
+        data = torch.stack([env.rollout(10, actor) for _ in range(3)])  # [N, T], rows from reset
+        env.close()
+        assert data.batch_size == torch.Size([3, 10])
+        out = _check_output(GPOMDPLoss(actor, gamma=0.99), data)
+        torch.testing.assert_close(out["mean_return"], data["next", "reward"].sum() / 3)
+        assert out["mean_episode_length"] == 10

@@ -1,0 +1,329 @@
+"""G(PO)MDP policy-gradient loss with the average discounted reward baseline.
+
+G(PO)MDP (Baxter & Bartlett, 2001) is the learning algorithm of both the non-adaptive
+baseline and PG-NSD-RL in "Model-Free Non-Stationarity Detection and Adaptation in RL"
+(Sections 2.1 and 6). It refines REINFORCE by crediting the reward at time ``t`` only to
+the actions taken up to ``t``, and is paired with the average discounted reward baseline.
+"""
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams, is_tensor_collection
+from tensordict.nn import (
+    CompositeDistribution,
+    ProbabilisticTensorDictSequential,
+    dispatch,
+)
+from tensordict.utils import NestedKey
+from torchrl.objectives.common import LossModule
+from torchrl.objectives.utils import _maybe_get_or_select, _sum_td_features
+
+from torchrl_nsd._trajectories import _squeeze_trailing, valid_step_mask
+from torchrl_nsd._validation import check_choice, check_positive_real
+
+__all__ = ["GPOMDPLoss", "reverse_cumsum"]
+
+_BASELINES = (None, "average", "leave_one_out")
+_REDUCTIONS = ("mean", "sum", "none")
+
+
+def reverse_cumsum(x: torch.Tensor, dim: int = -1) -> torch.Tensor:
+    """Undiscounted reward-to-go ``y_t = sum_{t' >= t} x_t'`` along ``dim``.
+
+    The G(PO)MDP loss applies it to rewards that are already discounted from the start of
+    the trajectory (``x_t = gamma^t r_t``). TorchRL's
+    :func:`~torchrl.objectives.value.functional.reward2go` with ``gamma=1`` computes the
+    same sum, but through an ``O(T^2)`` convolution over split-and-padded episodes, so
+    the plain flip-cumsum is used here.
+
+    Args:
+        x: tensor to sum.
+        dim: dimension along which to sum (the time dimension). Defaults to ``-1``.
+
+    Returns:
+        A tensor of the shape of ``x``.
+
+    Examples:
+        >>> reverse_cumsum(torch.tensor([[1.0, 2.0, 3.0]]))
+        tensor([[6., 5., 3.]])
+    """
+    return x.flip(dim).cumsum(dim).flip(dim)
+
+
+def _sum_event(x: torch.Tensor, batch_dims: int) -> torch.Tensor:
+    """Sums the dimensions of ``x`` beyond the first ``batch_dims``."""
+    if x.ndim <= batch_dims:
+        return x
+    return x.reshape(*x.shape[:batch_dims], -1).sum(-1)
+
+
+class GPOMDPLoss(LossModule):
+    """G(PO)MDP loss: minimising it ascends the expected discounted return ``J``.
+
+    The input is a batch of shape ``[N, T]`` whose row ``j`` is one trajectory started at
+    ``t = 0`` (see :mod:`torchrl_nsd._trajectories`: steps after the first ``done`` and
+    steps where ``("collector", "mask")`` is ``False`` are padding). With the discounted
+    rewards ``x_{j,t} = gamma^t r_{j,t}`` (exact ``gamma^t`` from the trajectory start) and
+    the baseline ``b_t``, the G(PO)MDP estimate of the policy gradient (Eq. 2 of the
+    paper, Baxter & Bartlett 2001) is::
+
+        g = 1/N sum_j sum_t (sum_{t' <= t} grad log pi(a_{j,t'} | s_{j,t'})) (x_{j,t} - b_t)
+
+    and the loss is its surrogate, whose gradient is ``-g``::
+
+        loss_objective = -1/N sum_j sum_t log pi(a_{j,t} | s_{j,t}) sum_{t' >= t} (x_{j,t'} - b_t')
+
+    where every sum runs over valid steps only. The log-probabilities are recomputed
+    under the current actor parameters from the stored actions (never re-sampled); the
+    behaviour log-prob that the collector stores is not read.
+
+    Baselines:
+        - ``"average"``: the average discounted reward baseline of the paper,
+          ``b_t = mean_{j valid at t} x_{j,t}``. Because ``b_t`` contains sample ``j``
+          itself, the estimate has expectation ``(1 - 1/N) grad J`` (for rows of equal
+          length): the usual small shrinkage of a batch-mean baseline.
+        - ``"leave_one_out"``: ``b_t`` averages the other valid trajectories only, which
+          makes the estimate exactly unbiased; it equals ``"average"`` rescaled by
+          ``N_t / (N_t - 1)``, with ``N_t`` the number of rows valid at ``t``.
+        - ``None``: no baseline (``b_t = 0``), unbiased.
+
+        When rows end at different times (``done`` before ``T``), a baseline applied
+        only at valid steps is no longer exactly unbiased; fixed-horizon tasks such as
+        Pendulum are unaffected.
+
+    Args:
+        actor_network (ProbabilisticTensorDictSequential): the policy; it must expose
+            ``get_dist`` (e.g. a :class:`~torchrl.modules.ProbabilisticActor`).
+
+    Keyword Args:
+        gamma (float): discount factor in ``[0, 1]``. Defaults to ``0.99`` (Table 3).
+        baseline (str or None): ``"average"`` (default), ``"leave_one_out"`` or ``None``.
+        reduction (str, optional): how the per-trajectory terms are combined:
+            ``"mean"`` (default, the ``1/N`` of Eq. 2, ``N`` counting rows with at least
+            one valid step), ``"sum"``, or ``"none"`` (one value per trajectory, shape
+            ``[N]``).
+        functional (bool): whether the actor is functionalised, as in TorchRL's losses.
+            Defaults to ``True``.
+
+    The output holds ``"loss_objective"`` (the only ``loss*`` entry, so TorchRL's
+    optimisation steppers add nothing else to the objective) and the detached
+    diagnostics ``"mean_return"`` (undiscounted), ``"mean_discounted_return"``,
+    ``"mean_episode_length"`` and ``"entropy"`` (per valid step; a Monte Carlo estimate
+    ``-log pi(a|s)`` when the distribution has no closed-form entropy).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.modules import NormalParamExtractor, ProbabilisticActor
+        >>> net = torch.nn.Sequential(torch.nn.Linear(3, 2), NormalParamExtractor())
+        >>> actor = ProbabilisticActor(
+        ...     TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"]),
+        ...     in_keys=["loc", "scale"], distribution_class=torch.distributions.Normal)
+        >>> loss = GPOMDPLoss(actor, gamma=0.99)
+        >>> N, T = 4, 5
+        >>> data = TensorDict({
+        ...     "observation": torch.randn(N, T, 3),
+        ...     "action": torch.randn(N, T, 1),
+        ...     "next": {"reward": torch.randn(N, T, 1),
+        ...              "done": torch.zeros(N, T, 1, dtype=torch.bool)},
+        ... }, [N, T])
+        >>> out = loss(data)
+        >>> out["loss_objective"].backward()
+        >>> sorted(out.keys())
+        ['entropy', 'loss_objective', 'mean_discounted_return', 'mean_episode_length', 'mean_return']
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys, set with ``set_keys(name=key)``.
+
+        Attributes:
+            action (NestedKey): the stored action, scored under the current policy.
+                Defaults to ``"action"``.
+            reward (NestedKey): the reward of each step. Defaults to ``("next", "reward")``.
+            done (NestedKey): end of an episode; the first ``done`` of a row closes its
+                trajectory. Defaults to ``("next", "done")``.
+            terminated (NestedKey): accepted for symmetry with TorchRL's losses but not
+                read: G(PO)MDP does not bootstrap, so termination and truncation both
+                end the Monte Carlo return. Defaults to ``("next", "terminated")``.
+            mask (NestedKey): optional validity mask (``False`` = padding).
+                Defaults to ``("collector", "mask")``.
+        """
+
+        action: NestedKey = "action"
+        reward: NestedKey = ("next", "reward")
+        done: NestedKey = ("next", "done")
+        terminated: NestedKey = ("next", "terminated")
+        mask: NestedKey = ("collector", "mask")
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    default_value_estimator = None
+    _schedulable_buffers = frozenset({"gamma"})
+    out_keys = [
+        "loss_objective",
+        "mean_return",
+        "mean_discounted_return",
+        "mean_episode_length",
+        "entropy",
+    ]
+
+    actor_network: ProbabilisticTensorDictSequential
+    actor_network_params: TensorDictParams | None
+    target_actor_network_params: TensorDictParams | None
+
+    def __init__(
+        self,
+        actor_network: ProbabilisticTensorDictSequential,
+        *,
+        gamma: float = 0.99,
+        baseline: str | None = "average",
+        reduction: str | None = None,
+        functional: bool = True,
+    ) -> None:
+        if not callable(getattr(actor_network, "get_dist", None)):
+            raise ValueError(
+                "actor_network must expose get_dist() (e.g. a torchrl ProbabilisticActor); "
+                f"got {type(actor_network).__name__}, which has no distribution"
+            )
+        gamma = check_positive_real("gamma", gamma, allow_zero=True)
+        if gamma > 1.0:
+            raise ValueError(f"gamma must be a number in [0, 1], got {gamma!r}")
+        if baseline is not None:
+            check_choice("baseline", baseline, _BASELINES[1:])
+        self._functional = functional
+        super().__init__()
+        self.baseline = baseline
+        reduction = "mean" if reduction is None else reduction
+        self.reduction = check_choice("reduction", reduction, _REDUCTIONS)
+        self.register_buffer("gamma", torch.tensor(gamma, dtype=torch.float64))
+        self._in_keys = None
+        if functional:
+            self.convert_to_functional(actor_network, "actor_network", create_target_params=False)
+        else:
+            self.actor_network = actor_network
+
+    @property
+    def functional(self) -> bool:
+        return self._functional
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        # no value estimator: only the in_keys depend on the tensor keys
+        self._in_keys = None
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        if self._in_keys is None:
+            keys = [self.tensor_keys.action, self.tensor_keys.reward, self.tensor_keys.done]
+            keys += [key for key in self.actor_network.in_keys if key not in keys]
+            self._in_keys = keys
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values) -> None:
+        self._in_keys = values
+
+    def _log_prob(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """Log-prob of the stored actions and entropy under the current actor, ``[N, T]``."""
+        params = self.actor_network_params if self.functional else None
+        ctx = (
+            params.to_module(self.actor_network, preserve_module_state=False)
+            if params is not None
+            else contextlib.nullcontext()
+        )
+        with ctx:
+            dist = self.actor_network.get_dist(tensordict)
+        if isinstance(dist, CompositeDistribution):
+            action = tensordict
+        else:
+            action = _maybe_get_or_select(tensordict, self.tensor_keys.action)
+        log_prob = dist.log_prob(action)
+        if is_tensor_collection(log_prob):
+            log_prob = _sum_td_features(log_prob)
+        try:
+            entropy = dist.entropy().detach()
+            if is_tensor_collection(entropy):
+                entropy = _sum_td_features(entropy)
+        except NotImplementedError:
+            entropy = -log_prob.detach()  # Monte Carlo estimate: E_pi[-log pi]
+        # factorised action components (e.g. torch Normal over [..., d]) add up
+        batch_dims = tensordict.batch_dims
+        return _sum_event(log_prob, batch_dims), _sum_event(entropy, batch_dims)
+
+    def _centred_rewards(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """``x_{j,t} - b_t`` at valid steps, 0 at padding."""
+        if self.baseline is None:
+            return x
+        n_valid = mask.sum(0, keepdim=True)  # N_t, shape [1, T]
+        b = x.sum(0, keepdim=True) / n_valid.clamp_min(1)  # average discounted reward baseline
+        centred = torch.where(mask, x - b, torch.zeros_like(x))
+        if self.baseline == "leave_one_out":
+            # x - (N_t b - x) / (N_t - 1) = N_t / (N_t - 1) (x - b)
+            scale = n_valid / (n_valid - 1).clamp_min(1)
+            centred = centred * torch.where(n_valid > 1, scale, torch.ones_like(scale))
+        return centred
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Computes the G(PO)MDP surrogate loss and the batch diagnostics.
+
+        Args:
+            tensordict: batch of shape ``[N, T]`` (trajectories x time).
+
+        Returns:
+            A tensordict with empty batch size holding ``"loss_objective"`` and the
+            detached diagnostics.
+        """
+        if tensordict.batch_dims != 2:
+            raise ValueError(
+                "GPOMDPLoss expects a batch of shape [N, T] (trajectories x time, each row "
+                f"starting at t=0), got batch_size={list(tensordict.batch_size)}; reshape "
+                "a flat collector batch to [n_envs, T]"
+            )
+        mask = valid_step_mask(tensordict, self.tensor_keys.done, self.tensor_keys.mask)
+        if mask.shape != tensordict.batch_size:
+            raise ValueError(
+                f"valid_step_mask returned shape {list(mask.shape)} for a batch of shape "
+                f"{list(tensordict.batch_size)}"
+            )
+        reward = _squeeze_trailing(tensordict.get(self.tensor_keys.reward), 2)
+        reward = torch.where(mask, reward, torch.zeros_like(reward))
+        n_steps = reward.shape[-1]
+        t = torch.arange(n_steps, device=reward.device, dtype=reward.dtype)
+        discount = self.gamma.to(reward) ** t  # gamma^t from the trajectory start
+        x = reward * discount  # x_{j,t} = gamma^t r_{j,t}
+        # sum_{t' >= t} (x_{j,t'} - b_t'): the weight of log pi(a_{j,t}|s_{j,t}) in Eq. 2
+        weight = reverse_cumsum(self._centred_rewards(x, mask)).detach()
+
+        log_prob, entropy = self._log_prob(tensordict)
+        # select rather than multiply: log-probs at padding may be non-finite
+        per_step = torch.where(mask, -log_prob * weight, torch.zeros_like(log_prob))
+        per_traj = per_step.sum(-1)  # [N]
+        row_valid = mask.any(-1)
+        if self.reduction == "none":
+            loss = per_traj
+        else:
+            loss = self._reduce_loss(per_traj, mask=row_valid)  # 1/N of Eq. 2 for "mean"
+
+        n_traj = row_valid.sum().clamp_min(1)
+        n_valid = mask.sum().clamp_min(1)
+        td_out = TensorDict(
+            {
+                "loss_objective": loss,
+                "mean_return": reward.sum() / n_traj,
+                "mean_discounted_return": x.sum() / n_traj,
+                "mean_episode_length": mask.sum().to(reward.dtype) / n_traj,
+                "entropy": torch.where(mask, entropy, torch.zeros_like(entropy)).sum() / n_valid,
+            },
+            batch_size=[],
+        )
+        for key in ("mean_return", "mean_discounted_return", "mean_episode_length", "entropy"):
+            td_out.set(key, td_out.get(key).detach())
+        self._clear_weakrefs(
+            tensordict, td_out, "actor_network_params", "target_actor_network_params"
+        )
+        return td_out
