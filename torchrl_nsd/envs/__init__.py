@@ -1,0 +1,30 @@
+"""Environments and non-stationarity: tasks, drift schedules and the drift transform (Section 6)."""
+from __future__ import annotations
+
+from torchrl_nsd.envs.drift import CLOCKS, DriftClockHook, DriftTransform
+from torchrl_nsd.envs.mountain_car import MountainCarEnv
+from torchrl_nsd.envs.pendulum import PendulumEnv
+from torchrl_nsd.envs.schedules import (
+    ClampedRamp,
+    Constant,
+    RandomWalk,
+    Schedule,
+    Sinusoid,
+    Step,
+    SumSchedule,
+)
+
+__all__ = [
+    "CLOCKS",
+    "ClampedRamp",
+    "Constant",
+    "DriftClockHook",
+    "DriftTransform",
+    "MountainCarEnv",
+    "PendulumEnv",
+    "RandomWalk",
+    "Schedule",
+    "Sinusoid",
+    "Step",
+    "SumSchedule",
+]

@@ -1,0 +1,168 @@
+"""Batched continuous Mountain Car with the paper's reward, as a stateless TorchRL env.
+
+The paper's Mountain Car (Section 6, Table 3: batch ``N = 100``, horizon 500) is rllab's
+Box2D ``MountainCarEnv``: reward ``-1 + height`` per step, episode over when
+``x >= 0.6`` or ``|x| >= 2``, positions and velocities in Box2D units (m, m/s). We keep
+that reward and an absorbing goal, but on the classic continuous mountain-car dynamics of
+gymnasium's ``MountainCarContinuous-v0`` (no Box2D dependency, exactly reproducible):
+
+.. math::
+
+    v_{t+1} = \\mathrm{clip}(v_t + 0.0015\\,\\mathrm{clip}(a_t, \\pm 1)
+              - 0.0025\\cos(3 x_t), \\pm 0.07), \\quad
+    x_{t+1} = \\mathrm{clip}(x_t + v_{t+1}, [-1.2, 0.6]),
+
+with ``v_{t+1} = 0`` when the car hits the left wall (``x = -1.2``) moving left; reset
+``x ~ U(-0.6, -0.4)``, ``v = 0``. Choices (documented deviations):
+
+* **Reward** ``r_t = -1 + h(x_{t+1})`` with gymnasium's ``_height``
+  ``h(x) = 0.45 sin(3x) + 0.55``, taken after the step as rllab does. ``h`` lies in
+  ``[0.1, 1]`` (valley floor 0.1, goal ~0.99), so ``r`` lies in ``[-0.9, 0]``. rllab's
+  height is the cart's Box2D ``y`` (track ``1 - cos(pi x / 2)`` plus the cart's
+  half-height: ~0.1 at the valley floor, ~0.5 at its goal), so the two rewards agree at
+  the floor (~-0.9) and ours is up to ~0.5 higher near the goal: the same shape
+  (higher is better, every step costs), a different scale near the top.
+* **Termination** at gymnasium's goal ``x >= 0.45`` (the positions are gymnasium's; its
+  extra ``v >= 0`` condition is implied, since the car starts left of the goal).
+  rllab's ``|x| >= 2`` exit cannot happen here (``x`` is clipped to ``[-1.2, 0.6]``).
+  ``truncated`` after ``max_steps`` steps (paper: 500).
+* **Reset** is gymnasium's (``x ~ U(-0.6, -0.4)``, ``v = 0``); rllab starts at the
+  valley floor with ``x_dot ~ U(-1, 1)`` m/s.
+
+**Drift scale.** The paper's anomaly adds a clamped ramp ``nu`` (Eq. 29, ``e = 0.09``,
+``c = 15``, so up to ``e c = 1.35``) to ``x_dot`` in rllab's m/s. rllab's track is
+``y = 1 - cos(pi x / 2)`` (``sine_chain`` of width 4, height 1, gravity 10), so climbing
+from the valley floor to its goal ``x = 0.6`` needs ``sqrt(2 g (1 - cos(0.3 pi)))`` ~ 2.87
+m/s, while here reaching ``x = 0.45`` from the floor needs
+``sqrt(2 (0.0025 / 3)(1 + sin 1.35))`` ~ 0.0574 per step. We scale velocities by this
+ratio of escape speeds, :data:`PAPER_VELOCITY_SCALE` ~ 0.020, so that a drift is the same
+fraction of "the speed that solves the task" in both worlds (``nu`` plateaus at ~0.027,
+about 40% of ``max_speed``). The cruder "rllab velocities are about +-1 (its reset
+range U(-1, 1)) and map to +-0.07" gives 0.07: then ``e c`` maps to 0.0945, larger than
+``max_speed`` itself, which is why we do not use it. :func:`paper_drift_to_env` applies
+the scale.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_nsd._validation import check_positive_real
+from torchrl_nsd.envs.pendulum import BatchedControlEnv
+
+__all__ = [
+    "GYM_ESCAPE_SPEED",
+    "MountainCarEnv",
+    "PAPER_VELOCITY_SCALE",
+    "RLLAB_ESCAPE_SPEED",
+    "paper_drift_to_env",
+]
+
+#: Speed (m/s) rllab's cart needs at the valley floor to reach its goal x = 0.6 (g = 10).
+RLLAB_ESCAPE_SPEED = math.sqrt(2 * 10.0 * (1 - math.cos(0.3 * math.pi)))
+#: Speed (per step) the gymnasium car needs at the valley floor to reach x = 0.45.
+GYM_ESCAPE_SPEED = math.sqrt(2 * 0.0025 / 3 * (1 + math.sin(3 * 0.45)))
+#: Paper (rllab m/s) -> env velocity units; ~0.020.
+PAPER_VELOCITY_SCALE = GYM_ESCAPE_SPEED / RLLAB_ESCAPE_SPEED
+
+
+def paper_drift_to_env(e: float, *, velocity_scale: float = PAPER_VELOCITY_SCALE) -> float:
+    """Converts a paper velocity drift (rllab m/s) into :class:`MountainCarEnv` units.
+
+    Args:
+        e: drift magnitude in the paper's units (e.g. the ramp speed ``e = 0.09``).
+        velocity_scale: paper-to-env velocity ratio; defaults to
+            :data:`PAPER_VELOCITY_SCALE` (ratio of escape speeds, module docstring).
+
+    Examples:
+        >>> round(paper_drift_to_env(0.09), 5)
+        0.0018
+    """
+    e = check_positive_real("e", e, allow_zero=True)
+    return e * check_positive_real("velocity_scale", velocity_scale)
+
+
+class MountainCarEnv(BatchedControlEnv):
+    """``N`` continuous mountain cars: gymnasium dynamics, the paper's ``-1 + height`` reward.
+
+    Observation ``[x, x_dot]`` (key ``"observation"``; the dynamics read the copy in
+    ``"state"``), action ``[N, 1]`` force in ``[-1, 1]`` (clipped inside the dynamics),
+    reward ``-1 + h(x_{t+1})``, terminated at ``x >= 0.45``, truncated after
+    ``max_steps``. See the module docstring for the equations and the choices made.
+
+    Args:
+        num_envs: batch size ``N`` (paper: 100).
+        max_steps: horizon (paper: 500).
+
+    Keyword Args:
+        device: torch device.
+        dtype: ``torch.float32`` (default) or ``torch.float64``.
+        seed: seed of the env's generator (``None``: drawn from torch's global RNG).
+
+    Examples:
+        >>> env = MountainCarEnv(num_envs=3, seed=0)
+        >>> td = env.rollout(500, break_when_any_done=False)
+        >>> td["next", "observation"].shape
+        torch.Size([3, 500, 2])
+        >>> bool((td["next", "reward"] <= 0).all())
+        True
+    """
+
+    min_position = -1.2
+    max_position = 0.6
+    max_speed = 0.07
+    goal_position = 0.45
+    power = 0.0015
+
+    obs_low = (min_position, -max_speed)
+    obs_high = (max_position, max_speed)
+    action_low = -1.0
+    action_high = 1.0
+    state_dim = 2
+
+    def __init__(
+        self,
+        num_envs: int = 100,
+        max_steps: int = 500,
+        *,
+        device: torch.device | str = "cpu",
+        dtype: torch.dtype = torch.float32,
+        seed: int | None = None,
+    ) -> None:
+        super().__init__(num_envs, max_steps, device=device, dtype=dtype, seed=seed)
+
+    @staticmethod
+    def height(x: torch.Tensor) -> torch.Tensor:
+        """gymnasium's ``_height``: ``0.45 sin(3x) + 0.55``."""
+        return torch.sin(3 * x).mul_(0.45).add_(0.55)
+
+    @staticmethod
+    def velocity_scale() -> float:
+        """Paper (rllab m/s) to env velocity ratio, :data:`PAPER_VELOCITY_SCALE`."""
+        return PAPER_VELOCITY_SCALE
+
+    def _initial_state(self, n: int) -> torch.Tensor:
+        x = self._uniform(-0.6, -0.4, n)
+        return torch.stack((x, torch.zeros_like(x)), dim=-1)
+
+    def _observation(self, state: torch.Tensor) -> torch.Tensor:
+        return state.clone()
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # [N, 1] views; few, fused ops (gymnasium's order of operations)
+        state = tensordict.get("state")
+        x, v = state[..., :1], state[..., 1:]
+        force = tensordict.get("action").clamp(self.action_low, self.action_high)
+        # v += force * power - 0.0025 cos(3x), then clipped to +-max_speed
+        v = torch.cos(3 * x).mul_(-0.0025).add_(force, alpha=self.power).add_(v)
+        v = v.clamp_(-self.max_speed, self.max_speed)
+        x = (x + v).clamp_(self.min_position, self.max_position)
+        v = v.masked_fill_((x <= self.min_position) & (v < 0), 0.0)  # inelastic left wall
+        return self._make_step_output(
+            torch.cat((x, v), dim=-1),
+            tensordict.get("step_count") + 1,
+            self.height(x).sub_(1.0),  # r = -1 + height(x_{t+1})
+            x >= self.goal_position,
+        )
