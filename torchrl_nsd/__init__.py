@@ -1,0 +1,87 @@
+"""torchrl_nsd: model-free non-stationarity detection and adaptation (NSD-RL) for TorchRL.
+
+Public names live here; import them from ``torchrl_nsd``:
+
+>>> from torchrl_nsd import arl0, threshold_for_arl0
+>>> arl0(3, 0.05), threshold_for_arl0(5000, 0.05)
+(8040.0, 3)
+"""
+from __future__ import annotations
+
+from .detection import (
+    BootstrapTestResult,
+    ChangeTestResult,
+    WindowedCUSUM,
+    arl0,
+    bootstrap_mean_test,
+    change_test,
+    expected_delay,
+    log_d2_categorical,
+    log_d2_gaussian,
+    optimal_target_categorical,
+    optimal_target_gaussian,
+    threshold_for_arl0,
+)
+from .envs import (
+    ClampedRamp,
+    Constant,
+    DriftClockHook,
+    DriftTransform,
+    MountainCarEnv,
+    PendulumEnv,
+    RandomWalk,
+    Schedule,
+    Sinusoid,
+    Step,
+    SumSchedule,
+)
+from .estimators import PerDecisionISEstimator
+from .objectives import GPOMDPLoss
+from .trainers import (
+    IterationRecorder,
+    NonStationarityDetector,
+    TrainerConfig,
+    attach_nsd,
+    make_env,
+    make_policy,
+    make_trainer,
+    reset_adam,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "BootstrapTestResult",
+    "ChangeTestResult",
+    "ClampedRamp",
+    "Constant",
+    "DriftClockHook",
+    "DriftTransform",
+    "GPOMDPLoss",
+    "IterationRecorder",
+    "MountainCarEnv",
+    "NonStationarityDetector",
+    "PendulumEnv",
+    "PerDecisionISEstimator",
+    "RandomWalk",
+    "Schedule",
+    "Sinusoid",
+    "Step",
+    "SumSchedule",
+    "TrainerConfig",
+    "WindowedCUSUM",
+    "arl0",
+    "attach_nsd",
+    "bootstrap_mean_test",
+    "change_test",
+    "expected_delay",
+    "log_d2_categorical",
+    "log_d2_gaussian",
+    "make_env",
+    "make_policy",
+    "make_trainer",
+    "optimal_target_categorical",
+    "optimal_target_gaussian",
+    "reset_adam",
+    "threshold_for_arl0",
+]

@@ -1,0 +1,31 @@
+"""Change detection for NSD-RL: the bootstrap test ``Te`` (Eq. 10), the windowed CUSUM
+(Eq. 25-27) and the Rényi-optimal target policy used for importance sampling (Eq. 14-24).
+
+>>> from torchrl_nsd.detection import WindowedCUSUM, arl0, threshold_for_arl0
+>>> threshold_for_arl0(5000, 0.05), arl0(3, 0.05)
+(3, 8040.0)
+"""
+from __future__ import annotations
+
+from .batch_test import ChangeTestResult, change_test, policy_distribution_params
+from .bootstrap import BootstrapTestResult, bootstrap_mean_test, welch_statistic
+from .cusum import WindowedCUSUM, arl0, expected_delay, threshold_for_arl0
+from .renyi import log_d2_categorical, log_d2_gaussian
+from .target_policy import optimal_target_categorical, optimal_target_gaussian
+
+__all__ = [
+    "BootstrapTestResult",
+    "ChangeTestResult",
+    "change_test",
+    "policy_distribution_params",
+    "WindowedCUSUM",
+    "arl0",
+    "bootstrap_mean_test",
+    "expected_delay",
+    "log_d2_categorical",
+    "log_d2_gaussian",
+    "optimal_target_categorical",
+    "optimal_target_gaussian",
+    "threshold_for_arl0",
+    "welch_statistic",
+]

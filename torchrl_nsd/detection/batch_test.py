@@ -1,0 +1,137 @@
+"""The two-batch test Te of Eq. 10 on RL data: π_μ per state, PDIS, bootstrap.
+
+Given the batch ``D_i`` collected by π_{θ_i} and the batch ``D_{i−k}`` collected by
+π_{θ_{i−k}}, :func:`change_test`
+
+1. evaluates both policies on the states of both batches (no environment interaction:
+   "the missing parametrizations can be computed straightforwardly", Section 4);
+2. builds the Rényi-optimal target π_μ for every state (Eq. 14; Gaussian: Section 4.1,
+   categorical/Gibbs: Eq. 22–24);
+3. computes the per-decision IS estimates of the undiscounted return of π_μ from each
+   batch (Eq. 5–7);
+4. compares them with the bootstrap test of Efron & Tibshirani (Eq. 10).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from torch import distributions as D
+
+from .bootstrap import bootstrap_mean_test
+from .target_policy import optimal_target_categorical, optimal_target_gaussian
+
+__all__ = ["ChangeTestResult", "change_test", "policy_distribution_params"]
+
+
+@dataclass
+class ChangeTestResult:
+    """Outcome of one Te(D_{μ/θ_i}, D_{μ/θ_{i−k}}, α) of Eq. 10."""
+
+    reject: bool
+    statistic: float
+    pvalue: float
+    estimate_new: float  # Ĵ_{μ/θ_i}, Eq. 7
+    estimate_old: float  # Ĵ_{μ/θ_{i−k}}
+    ess_new: float  # effective sample size N / d̂2 diagnostic of each batch
+    ess_old: float
+
+    @property
+    def outcome(self) -> int:
+        """Te of Eq. 10: +1 when H0 is rejected, −1 otherwise."""
+        return 1 if self.reject else -1
+
+
+def policy_distribution_params(dist: D.Distribution) -> tuple[str, tuple[torch.Tensor, ...]]:
+    """Return ``("gaussian", (loc, scale))`` or ``("categorical", (probs,))`` of a policy's distribution.
+
+    Supports ``Normal``, ``Independent(Normal)`` (e.g. :class:`torchrl.modules.IndependentNormal`),
+    ``Categorical`` and ``OneHotCategorical``. Squashed distributions (``TanhNormal``) are
+    rejected: π_μ of Section 4.1 is a Gaussian over the action itself.
+    """
+    base = dist
+    while isinstance(base, D.Independent):
+        base = base.base_dist
+    if type(base) is D.Normal or (isinstance(base, D.Normal) and not hasattr(base, "upscale")):
+        return "gaussian", (base.loc, base.scale)
+    if isinstance(base, (D.Categorical, D.OneHotCategorical)):
+        return "categorical", (base.probs,)
+    raise ValueError(
+        f"NSD-RL needs a Gaussian (Normal / IndependentNormal) or categorical policy, got "
+        f"{type(dist).__name__}; squashed or transformed distributions are not supported"
+    )
+
+
+def _evaluate(policy, params, td: TensorDictBase):
+    with torch.no_grad(), params.to_module(policy):
+        return policy_distribution_params(policy.get_dist(td))
+
+
+def _target_log_prob(kind: str, params: tuple[torch.Tensor, ...], action: torch.Tensor) -> torch.Tensor:
+    if kind == "gaussian":
+        loc, scale = params
+        if action.shape != loc.shape and action.shape == loc.shape[:-1]:
+            action = action.unsqueeze(-1)
+        return D.Normal(loc, scale).log_prob(action).sum(-1)
+    (probs,) = params
+    if action.shape == probs.shape:  # one-hot actions
+        action = action.argmax(-1)
+    elif action.shape == probs.shape[:-1] + (1,):
+        action = action.squeeze(-1)
+    return torch.log(probs.gather(-1, action.long().unsqueeze(-1)).squeeze(-1))
+
+
+def change_test(
+    policy,
+    batch_new: TensorDictBase,
+    params_new: TensorDictBase,
+    batch_old: TensorDictBase,
+    params_old: TensorDictBase,
+    *,
+    estimator,
+    alpha: float = 0.05,
+    num_resamples: int = 1000,
+    generator: torch.Generator | None = None,
+    action_key="action",
+) -> ChangeTestResult:
+    """Te of Eq. 10 between ``batch_new`` (collected with ``params_new``) and ``batch_old``.
+
+    Args:
+        policy: a probabilistic actor exposing ``get_dist(td)`` (e.g. ``ProbabilisticActor``).
+        batch_new: ``[N, T]`` batch of iteration i.
+        params_new: parameters of π_{θ_i} (``TensorDict.from_module(policy)``).
+        batch_old: ``[N', T']`` batch of iteration i − k.
+        params_old: parameters of π_{θ_{i−k}}.
+        estimator: a :class:`~torchrl_nsd.estimators.PerDecisionISEstimator`; the target
+            log-probability is written under its ``target_log_prob_key``.
+        alpha: level of the test.
+        num_resamples: bootstrap resamples B.
+        generator: random generator of the bootstrap.
+        action_key: where the actions are stored.
+    """
+    estimates, ess = [], []
+    for td in (batch_new, batch_old):
+        kind, p_new = _evaluate(policy, params_new, td)
+        _, p_old = _evaluate(policy, params_old, td)
+        if kind == "gaussian":  # Eq. 14–15, per state
+            target = optimal_target_gaussian(p_new[0], p_new[1], p_old[0], p_old[1])
+        else:  # Eq. 22–24
+            target = (optimal_target_categorical(p_new[0], p_old[0]),)
+        td = td.copy()
+        td.set(estimator.target_log_prob_key, _target_log_prob(kind, target, td.get(action_key)))
+        out = estimator(td)
+        estimates.append(out.get(estimator.out_key))
+        ess.append(estimator.effective_sample_size(out.get("log_weight")))
+    res = bootstrap_mean_test(
+        estimates[0], estimates[1], alpha=alpha, num_resamples=num_resamples, generator=generator
+    )
+    return ChangeTestResult(
+        reject=bool(res.reject),
+        statistic=float(res.statistic),
+        pvalue=float(res.pvalue),
+        estimate_new=float(estimates[0].mean()),
+        estimate_old=float(estimates[1].mean()),
+        ess_new=float(ess[0]),
+        ess_old=float(ess[1]),
+    )

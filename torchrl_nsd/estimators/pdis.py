@@ -1,0 +1,229 @@
+"""Per-decision importance sampling (PDIS) of the undiscounted return (paper Eq. 5-7).
+
+NSD-RL compares the expected undiscounted return ``J̄(π_μ)`` of one target policy
+estimated from the batches of two iterations (Eq. 5, 6). Per-decision IS weights the
+reward of step ``t`` only by the likelihood ratio of the actions up to ``t`` (Sec. 2.2):
+
+    PDIS_j = Σ_t (Π_{t'≤t} π_μ(a_t'|s_t') / π_b(a_t'|s_t')) r_t,
+
+and ``Ĵ = mean_j PDIS_j`` (Eq. 7). It is unbiased and has lower variance than weighting
+the whole return by the full-trajectory ratio.
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import unravel_key
+
+from torchrl_nsd._trajectories import valid_step_mask
+
+__all__ = ["PerDecisionISEstimator"]
+
+
+def _step_values(td: TensorDictBase, key, name: str) -> torch.Tensor:
+    """``td[key]`` with shape ``td.batch_size`` (trailing singleton dims squeezed)."""
+    value = td.get(key, None)
+    if value is None:
+        raise KeyError(f"{name} {key!r} not found in the tensordict (keys: {list(td.keys(True))})")
+    while value.ndim > td.batch_dims:
+        if value.shape[-1] != 1:
+            raise ValueError(
+                f"{name} {key!r} must have shape {tuple(td.batch_size)} (optionally with a "
+                f"trailing singleton dim), got {tuple(value.shape)}; sum per-dimension "
+                "log-probabilities over the action dimensions first"
+            )
+        value = value.squeeze(-1)
+    return value
+
+
+def _log_sum_signed(log_abs: torch.Tensor, positive: torch.Tensor, dim: int) -> torch.Tensor:
+    """``Σ ± exp(log_abs)`` over ``dim``, stable: inf only when the sum itself overflows."""
+    neg_inf = torch.full_like(log_abs, float("-inf"))
+    lse_pos = torch.logsumexp(torch.where(positive, log_abs, neg_inf), dim=dim)
+    lse_neg = torch.logsumexp(torch.where(positive, neg_inf, log_abs), dim=dim)
+    top = torch.maximum(lse_pos, lse_neg)
+    empty = top == float("-inf")
+    top_safe = torch.where(empty, torch.zeros_like(top), top)
+    diff = (lse_pos - top_safe).exp() - (lse_neg - top_safe).exp()  # in [-1, 1]
+    mag = (top_safe + diff.abs().log()).exp()  # exp(-inf) = 0 when diff == 0
+    return torch.where(empty, torch.zeros_like(top), diff.sign() * mag)
+
+
+class PerDecisionISEstimator(TensorDictModuleBase):
+    """Per-decision IS estimate of a target policy's undiscounted return (Eq. 5-7).
+
+    Reads a ``[..., n_traj, T]`` batch in the layout of :mod:`torchrl_nsd._trajectories`
+    (one trajectory per row starting at ``t = 0``; steps after the first ``done`` or with
+    ``("collector", "mask")`` False are padding, with log-ratio 0 and reward 0).
+    Everything is computed in float64 and in log space: the cumulative log-ratios are
+    exponentiated only together with the rewards, so a product of large ratios gives
+    ``inf`` only when the PDIS value itself overflows, never NaN. A target log-prob of
+    ``-inf`` (an action the target never takes) is allowed and gives weight 0.
+
+    Args:
+        target_log_prob_key: per-step ``log π_target(a_t|s_t)``.
+        behaviour_log_prob_key: per-step ``log π_b(a_t|s_t)``; TorchRL collectors store it
+            as ``"action_log_prob"`` with ``ProbabilisticActor(return_log_prob=True)``.
+        reward_key: per-step reward (a trailing singleton dim is allowed).
+        done_key: done flags, used to find the end of each row's first episode.
+        mask_key: optional validity mask (used when present).
+        out_key: output entry holding the per-trajectory PDIS value.
+        log_weight_key: output entry holding the log full-trajectory weight.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({
+        ...     "target_log_prob": torch.log(torch.tensor([[2.0, 0.5]])),
+        ...     "action_log_prob": torch.zeros(1, 2),
+        ...     "next": {"reward": torch.ones(1, 2, 1),
+        ...              "done": torch.zeros(1, 2, 1, dtype=torch.bool)},
+        ... }, batch_size=[1, 2])
+        >>> est = PerDecisionISEstimator()
+        >>> est(td)["pdis_return"]  # 2·1 + (2·0.5)·1
+        tensor([3.])
+        >>> est.estimate(td)
+        tensor(3.)
+    """
+
+    def __init__(
+        self,
+        *,
+        target_log_prob_key="target_log_prob",
+        behaviour_log_prob_key="action_log_prob",
+        reward_key=("next", "reward"),
+        done_key=("next", "done"),
+        mask_key=("collector", "mask"),
+        out_key="pdis_return",
+        log_weight_key="log_weight",
+    ) -> None:
+        super().__init__()
+        names = {
+            "target_log_prob_key": target_log_prob_key,
+            "behaviour_log_prob_key": behaviour_log_prob_key,
+            "reward_key": reward_key,
+            "done_key": done_key,
+            "mask_key": mask_key,
+            "out_key": out_key,
+            "log_weight_key": log_weight_key,
+        }
+        keys = {}
+        for name, key in names.items():
+            try:
+                keys[name] = unravel_key(key)
+            except Exception as err:  # tensordict raises several types for bad keys
+                raise ValueError(
+                    f"{name} must be a string or a tuple of strings, got {key!r}"
+                ) from err
+        if keys["out_key"] == keys["log_weight_key"]:
+            raise ValueError("out_key and log_weight_key must differ")
+        self.target_log_prob_key = keys["target_log_prob_key"]
+        self.behaviour_log_prob_key = keys["behaviour_log_prob_key"]
+        self.reward_key = keys["reward_key"]
+        self.done_key = keys["done_key"]
+        self.mask_key = keys["mask_key"]
+        self.out_key = keys["out_key"]
+        self.log_weight_key = keys["log_weight_key"]
+        # the mask entry is optional, so it is not listed among the required in_keys
+        self.in_keys = [
+            self.target_log_prob_key,
+            self.behaviour_log_prob_key,
+            self.reward_key,
+            self.done_key,
+        ]
+        self.out_keys = [self.out_key, self.log_weight_key]
+
+    def _inputs(self, td: TensorDictBase):
+        if not isinstance(td, TensorDictBase):
+            raise ValueError(f"td must be a TensorDict, got {type(td).__name__}")
+        if td.batch_dims < 1:
+            raise ValueError("td must have a time dimension: batch_size [..., n_traj, T]")
+        lp_t = _step_values(td, self.target_log_prob_key, "target_log_prob_key")
+        lp_b = _step_values(td, self.behaviour_log_prob_key, "behaviour_log_prob_key")
+        reward = _step_values(td, self.reward_key, "reward_key")
+        if td.get(self.done_key, None) is None:
+            raise KeyError(f"done_key {self.done_key!r} not found in the tensordict")
+        valid = valid_step_mask(td, self.done_key, self.mask_key)
+        out_dtype = torch.promote_types(reward.dtype, torch.promote_types(lp_t.dtype, lp_b.dtype))
+        if not out_dtype.is_floating_point:
+            out_dtype = torch.get_default_dtype()
+        lp_t, lp_b, reward = (x.to(torch.float64) for x in (lp_t, lp_b, reward))
+        checks = (
+            (self.target_log_prob_key, lp_t.isnan() | (lp_t == float("inf"))),
+            (self.behaviour_log_prob_key, ~lp_b.isfinite()),
+            (self.reward_key, ~reward.isfinite()),
+        )
+        for key, bad in checks:
+            if bool((bad & valid).any()):
+                raise ValueError(f"entry {key!r} contains NaN or inf values in valid steps")
+        zero = torch.zeros((), dtype=torch.float64, device=reward.device)
+        # padded steps: log-ratio 0 and reward 0 (where() also drops NaN garbage there)
+        log_ratio = torch.where(valid, lp_t - torch.where(valid, lp_b, zero), zero)
+        reward = torch.where(valid, reward, zero)
+        return log_ratio, reward, out_dtype
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        """Per-trajectory PDIS values and log full-trajectory weights.
+
+        Args:
+            td: batch of shape ``[..., n_traj, T]``.
+
+        Returns:
+            A new TensorDict of batch size ``td.batch_size[:-1]`` with ``out_key``
+            (PDIS_j) and ``log_weight_key`` (``Σ_t`` of the valid log-ratios).
+        """
+        log_ratio, reward, out_dtype = self._inputs(td)
+        cum = log_ratio.cumsum(-1)  # log Π_{t'≤t} π_μ/π_b (Eq. 4, per decision)
+        # PDIS_j = Σ_t exp(cum_t) r_t = Σ_t ±exp(cum_t + log|r_t|); r_t = 0 terms vanish
+        nonzero = reward != 0
+        log_abs = torch.where(
+            nonzero,
+            cum + torch.where(nonzero, reward.abs(), torch.ones_like(reward)).log(),
+            torch.full_like(cum, float("-inf")),
+        )
+        pdis = _log_sum_signed(log_abs, reward > 0, dim=-1)
+        out = TensorDict({}, batch_size=td.batch_size[:-1], device=td.device)
+        out.set(self.out_key, pdis.to(out_dtype))
+        out.set(self.log_weight_key, cum[..., -1].to(out_dtype))
+        return out
+
+    def estimate(self, td: TensorDictBase) -> torch.Tensor:
+        """Ĵ = mean over trajectories of the PDIS values (Eq. 7).
+
+        Args:
+            td: batch of shape ``[..., n_traj, T]``.
+
+        Returns:
+            A tensor of shape ``td.batch_size[:-2]`` (a scalar for ``[n_traj, T]``).
+        """
+        if td.batch_dims < 2:
+            raise ValueError("estimate needs a batch of trajectories: batch_size [..., n_traj, T]")
+        return self(td).get(self.out_key).mean(-1)
+
+    @staticmethod
+    def effective_sample_size(log_weight: torch.Tensor) -> torch.Tensor:
+        """Kish effective sample size ``(Σw)² / Σw²`` over the last dim, in log space.
+
+        Args:
+            log_weight: log importance weights ``[..., n]`` (``-inf`` means weight 0).
+
+        Returns:
+            ESS of shape ``[...]``, in ``[1, n]`` (0 if every weight is 0).
+
+        Examples:
+            >>> PerDecisionISEstimator.effective_sample_size(torch.zeros(4))
+            tensor(4.)
+        """
+        if not isinstance(log_weight, torch.Tensor) or log_weight.ndim == 0:
+            raise ValueError("log_weight must be a tensor with at least one dimension")
+        if not log_weight.is_floating_point():
+            log_weight = log_weight.to(torch.get_default_dtype())
+        if bool((log_weight.isnan() | (log_weight == float("inf"))).any()):
+            raise ValueError("log_weight contains NaN or +inf values")
+        lw = log_weight.to(torch.float64)
+        num = 2.0 * torch.logsumexp(lw, dim=-1)
+        den = torch.logsumexp(2.0 * lw, dim=-1)
+        empty = den == float("-inf")
+        ess = (num - torch.where(empty, torch.zeros_like(den), den)).exp()
+        return torch.where(empty, torch.zeros_like(ess), ess).to(log_weight.dtype)
