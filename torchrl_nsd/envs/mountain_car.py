@@ -47,7 +47,6 @@ from __future__ import annotations
 import math
 
 import torch
-from tensordict import TensorDictBase
 
 from torchrl_nsd._validation import check_positive_real
 from torchrl_nsd.envs.pendulum import BatchedControlEnv
@@ -150,19 +149,16 @@ class MountainCarEnv(BatchedControlEnv):
     def _observation(self, state: torch.Tensor) -> torch.Tensor:
         return state.clone()
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def dynamics(
+        self, state: torch.Tensor, action: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         # [N, 1] views; few, fused ops (gymnasium's order of operations)
-        state = tensordict.get("state")
         x, v = state[..., :1], state[..., 1:]
-        force = tensordict.get("action").clamp(self.action_low, self.action_high)
+        force = action.clamp(self.action_low, self.action_high)
         # v += force * power - 0.0025 cos(3x), then clipped to +-max_speed
         v = torch.cos(3 * x).mul_(-0.0025).add_(force, alpha=self.power).add_(v)
         v = v.clamp_(-self.max_speed, self.max_speed)
         x = (x + v).clamp_(self.min_position, self.max_position)
         v = v.masked_fill_((x <= self.min_position) & (v < 0), 0.0)  # inelastic left wall
-        return self._make_step_output(
-            torch.cat((x, v), dim=-1),
-            tensordict.get("step_count") + 1,
-            self.height(x).sub_(1.0),  # r = -1 + height(x_{t+1})
-            x >= self.goal_position,
-        )
+        # r = -1 + height(x_{t+1}); the episode ends at the goal
+        return torch.cat((x, v), dim=-1), self.height(x).sub_(1.0), x >= self.goal_position

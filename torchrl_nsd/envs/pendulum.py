@@ -59,9 +59,11 @@ class BatchedControlEnv(EnvBase):
     """Base for the batched classic-control envs: specs, seeding, (partial) resets.
 
     Subclasses set the class attributes ``obs_low``/``obs_high`` (observation bounds),
-    ``action_low``/``action_high``, ``state_dim``, and implement
-    :meth:`_initial_state`, :meth:`_observation` and ``_step``. ``_step`` should end
-    with :meth:`_make_step_output`.
+    ``action_low``/``action_high``, ``state_dim``, and implement three pure-tensor
+    functions: :meth:`_initial_state`, :meth:`_observation` and :meth:`dynamics`.
+    ``_reset`` and ``_step`` wrap them in tensordicts; a whole-horizon rollout on plain
+    tensors (:class:`~torchrl_nsd.collectors.BatchedRolloutCollector`) calls the same
+    three functions, so the physics is written once.
 
     Args:
         num_envs: number of independent environments ``N`` (the batch size ``[N]``).
@@ -174,6 +176,22 @@ class BatchedControlEnv(EnvBase):
         """Maps states ``[N, state_dim]`` to observations (a fresh tensor)."""
         raise NotImplementedError
 
+    def dynamics(
+        self, state: torch.Tensor, action: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One transition of every env on plain tensors (no tensordict, no side effects).
+
+        Args:
+            state: ``[N, state_dim]`` states ``s_t``.
+            action: ``[N, action_dim]`` actions ``a_t`` as the policy emitted them
+                (clipping to the action bounds, if any, is part of the dynamics).
+
+        Returns:
+            ``(next_state, reward, terminated)``: ``[N, state_dim]``, ``[N, 1]`` and a
+            ``[N, 1]`` bool tensor.
+        """
+        raise NotImplementedError
+
     # ----------------------------------------------------------------- reset
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         # Fresh data for the whole batch: with a partial "_reset" mask EnvBase.reset
@@ -209,6 +227,10 @@ class BatchedControlEnv(EnvBase):
         )
 
     # ------------------------------------------------------------------ step
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        state, reward, terminated = self.dynamics(tensordict.get("state"), tensordict.get("action"))
+        return self._make_step_output(state, tensordict.get("step_count") + 1, reward, terminated)
+
     def _make_step_output(
         self,
         state: torch.Tensor,
@@ -282,11 +304,12 @@ class PendulumEnv(BatchedControlEnv):
         th = state[..., :1]
         return torch.cat((th.cos(), th.sin(), state[..., 1:]), dim=-1)
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def dynamics(
+        self, state: torch.Tensor, action: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         # [N, 1] views; few, fused ops: this runs once per env step (gymnasium order of ops)
-        state = tensordict.get("state")
         th, thdot = state[..., :1], state[..., 1:]
-        u = tensordict.get("action").clamp(-self.max_torque, self.max_torque)
+        u = action.clamp(-self.max_torque, self.max_torque)
         # reward from the pre-step state and the clipped action
         cost = angle_normalize(th).square_()
         cost = torch.addcmul(cost, thdot, thdot, value=0.1)
@@ -295,10 +318,5 @@ class PendulumEnv(BatchedControlEnv):
         acc = th.sin().mul_(3 * self.g / (2 * self.l)).add_(u, alpha=3.0 / (self.m * self.l**2))
         newthdot = acc.mul_(self.dt).add_(thdot).clamp_(-self.max_speed, self.max_speed)
         newth = torch.add(th, newthdot, alpha=self.dt)
-        step_count = tensordict.get("step_count") + 1
-        return self._make_step_output(
-            torch.cat((newth, newthdot), dim=-1),
-            step_count,
-            reward,
-            torch.zeros_like(step_count, dtype=torch.bool),
-        )
+        terminated = torch.zeros(reward.shape, dtype=torch.bool, device=reward.device)
+        return torch.cat((newth, newthdot), dim=-1), reward, terminated

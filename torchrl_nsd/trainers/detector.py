@@ -329,3 +329,9 @@ class NonStationarityDetector(TrainerHookBase):
         self._buffer = {
             int(k): (v["batch"], v["params"]) for k, v in state_dict["buffer"].items()
         }
+        # the learning rate follows the restored phase (armed: regime, adapting: adapt_lr)
+        if self.optimizer is not None:
+            if self.cusum.active and self.regime_lr is not None:
+                _set_lr(self.optimizer, self.regime_lr)
+            elif self._armed_once and self.adapt_lr is not None:
+                _set_lr(self.optimizer, self.adapt_lr)

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import torch
 from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule
 from torch import nn
+from torchrl.checkpoint import Checkpoint
 from torchrl.collectors import Collector
 from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.modules import MLP, IndependentNormal, OneHotCategorical, ProbabilisticActor
@@ -63,6 +64,10 @@ class TrainerConfig:
             it). The tensors of one step are tiny ([100, 32]); with 2 intra-op threads on a
             busy 2-core machine a single ``tanh`` was measured at 568 µs against 5 µs with one
             thread, so one thread per run is the default (parallel sweeps use one process per core).
+        checkpoint_path: save a TorchRL :class:`~torchrl.checkpoint.Checkpoint` of the whole
+            trainer (policy, Adam, collector, detector, drift clock, recorder) here; resume
+            with ``trainer.load_from_file(path)``.
+        checkpoint_every: save every this many iterations (and at the end).
         extra_hooks: further hooks (objects with ``register(trainer)``) appended after NSD-RL's.
     """
 
@@ -91,6 +96,8 @@ class TrainerConfig:
     init_scale: float = 1.0
     progress_bar: bool = True
     num_threads: int | None = 1
+    checkpoint_path: str | None = None
+    checkpoint_every: int = 10
     extra_hooks: list = field(default_factory=list)
 
     def __post_init__(self):
@@ -266,6 +273,15 @@ def make_trainer(cfg: TrainerConfig | None = None, **overrides) -> tuple[Trainer
         progress_bar=cfg.progress_bar,
         log_interval=cfg.frames_per_batch,
         seed=cfg.seed,
+        **(
+            {
+                "checkpoint": Checkpoint(),
+                "save_trainer_file": cfg.checkpoint_path,
+                "save_trainer_interval": cfg.frames_per_batch * cfg.checkpoint_every - 1,
+            }
+            if cfg.checkpoint_path is not None
+            else {}
+        ),
     )
     hooks = attach_nsd(trainer, policy, env, cfg)
     hooks["policy"] = policy
