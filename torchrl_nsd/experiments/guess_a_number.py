@@ -213,29 +213,28 @@ def _fmt_gauss(g: Gaussian) -> str:
     return f"N({g[0]:.4g}, {g[1]:.4g})"
 
 
+def _markdown(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+_OURS_VS_PAPER = ["type I error (ours)", "std (ours)", "Eq. 9 (ours)",
+                  "type I error (paper)", "std (paper)", "Eq. 9 (paper)"]
+
+
+def _cells(res: TypeIErrorResult, paper) -> list[str]:
+    _, p_mean, p_std, p_obj = paper
+    return [f"{res.mean:.4f}", f"{res.std:.4f}", f"{res.objective:.6g}", str(p_mean), str(p_std), str(p_obj)]
+
+
 def format_table1(results: list[TypeIErrorResult]) -> str:
     """Markdown table of reproduced Table 1 next to the paper's values."""
-    lines = [
-        "| π_μ | type I error (ours) | std (ours) | Eq. 9 (ours) | type I error (paper) | std (paper) | Eq. 9 (paper) |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for res, (_, p_mean, p_std, p_obj) in zip(results, PAPER_TABLE1):
-        lines.append(
-            f"| {_fmt_gauss(res.target)} | {res.mean:.4f} | {res.std:.4f} | {res.objective:.6g} "
-            f"| {p_mean} | {p_std} | {p_obj} |"
-        )
-    return "\n".join(lines)
+    rows = [[_fmt_gauss(r.target)] + _cells(r, p) for r, p in zip(results, PAPER_TABLE1)]
+    return _markdown(["π_μ"] + _OURS_VS_PAPER, rows)
 
 
 def format_table2(results: list[TypeIErrorResult]) -> str:
     """Markdown table of reproduced Table 2 next to the paper's values."""
-    lines = [
-        "| π_{θ_{i−k}} | π_μ (ours) | type I error (ours) | std (ours) | Eq. 9 (ours) | type I error (paper) | std (paper) | Eq. 9 (paper) |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for res, (_, p_mean, p_std, p_obj) in zip(results, PAPER_TABLE2):
-        lines.append(
-            f"| {_fmt_gauss(res.behaviour_old)} | {_fmt_gauss(res.target)} | {res.mean:.4f} | {res.std:.4f} "
-            f"| {res.objective:.6g} | {p_mean} | {p_std} | {p_obj} |"
-        )
-    return "\n".join(lines)
+    rows = [[_fmt_gauss(r.behaviour_old), _fmt_gauss(r.target)] + _cells(r, p) for r, p in zip(results, PAPER_TABLE2)]
+    return _markdown(["π_{θ_{i−k}}", "π_μ (ours)"] + _OURS_VS_PAPER, rows)
