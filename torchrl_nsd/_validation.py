@@ -18,6 +18,9 @@ __all__ = [
     "check_positive_tensor",
     "check_same_shape",
     "check_choice",
+    "check_bool",
+    "check_seed",
+    "check_key",
 ]
 
 
@@ -52,16 +55,26 @@ def check_finite_tensor(name: str, value: torch.Tensor) -> torch.Tensor:
         raise ValueError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
     if not torch.is_floating_point(value):
         value = value.to(torch.get_default_dtype())
-    if not bool(torch.isfinite(value).all()):
+    # NaN and ±inf propagate through a sum, so a finite sum means finite entries (one
+    # cheap reduction); a non-finite sum may be an overflow: then check element-wise
+    if value.numel() and not bool(value.sum().isfinite()) and not bool(torch.isfinite(value).all()):
         raise ValueError(f"{name} contains NaN or inf values")
     return value
 
 
 def check_positive_tensor(name: str, value: torch.Tensor) -> torch.Tensor:
     """``value`` must be finite and strictly positive everywhere."""
-    value = check_finite_tensor(name, value)
-    if not bool((value > 0).all()):
-        raise ValueError(f"{name} must be strictly positive everywhere")
+    if not isinstance(value, torch.Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
+    if not torch.is_floating_point(value):
+        value = value.to(torch.get_default_dtype())
+    if value.numel():
+        # one reduction for both checks: min and max propagate NaN
+        lo, hi = (float(x) for x in torch.aminmax(value))
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            raise ValueError(f"{name} contains NaN or inf values")
+        if not lo > 0:
+            raise ValueError(f"{name} must be strictly positive everywhere")
     return value
 
 
@@ -78,3 +91,36 @@ def check_choice(name: str, value, choices) -> str:
     if value not in choices:
         raise ValueError(f"{name} must be one of {sorted(map(repr, choices))}, got {value!r}")
     return value
+
+
+def check_bool(name: str, value) -> bool:
+    """``value`` must be a Python (or numpy) bool."""
+    if not isinstance(value, bool) and type(value).__name__ != "bool_":
+        raise ValueError(f"{name} must be a bool, got {value!r}")
+    return bool(value)
+
+
+#: torch generators accept seeds in [0, 2**64 - 1]
+_MAX_SEED = 2**64 - 1
+
+
+def check_seed(name: str, value) -> int:
+    """``value`` must be an integer seed in ``[0, 2**64 - 1]`` (what ``torch.Generator`` accepts)."""
+    seed = check_positive_int(name, value, minimum=0)
+    if seed > _MAX_SEED:
+        raise ValueError(f"{name} must be at most 2**64 - 1, got {value!r}")
+    return seed
+
+
+def check_key(name: str, value):
+    """``value`` must be a tensordict key: a non-empty str or a non-empty tuple of them (nested)."""
+    from tensordict.utils import unravel_key
+
+    def leaves_ok(v) -> bool:
+        if isinstance(v, str):
+            return v != ""
+        return isinstance(v, tuple) and len(v) > 0 and all(leaves_ok(x) for x in v)
+
+    if not leaves_ok(value):
+        raise ValueError(f"{name} must be a non-empty string or a tuple of them, got {value!r}")
+    return unravel_key(value)

@@ -35,7 +35,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from torchrl_nsd._validation import check_positive_int
+from torchrl_nsd._validation import check_positive_int, check_seed
 
 __all__ = ["BatchedControlEnv", "PendulumEnv", "angle_normalize"]
 
@@ -53,6 +53,18 @@ def angle_normalize(x: torch.Tensor) -> torch.Tensor:
         -1.5708
     """
     return (x + math.pi) % (2 * math.pi) - math.pi
+
+
+def _check_device(device) -> torch.device:
+    """``device`` must name a torch device that exists on this machine."""
+    if device is None:
+        return torch.device("cpu")
+    try:
+        device = torch.device(device)
+        torch.empty(0, device=device)
+    except (RuntimeError, TypeError, AssertionError) as err:  # unknown name / not compiled in
+        raise ValueError(f"device must be an available torch device, got {device!r}: {err}") from None
+    return device
 
 
 class BatchedControlEnv(EnvBase):
@@ -107,8 +119,11 @@ class BatchedControlEnv(EnvBase):
         max_steps = check_positive_int("max_steps", max_steps)
         if dtype not in _FLOAT_DTYPES:
             raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype!r}")
+        if max_steps > 2**62:
+            raise ValueError(f"max_steps must be at most 2**62 (an int64 step count), got {max_steps!r}")
         if seed is not None:
-            seed = check_positive_int("seed", seed, minimum=0)
+            seed = check_seed("seed", seed)
+        device = _check_device(device)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.dtype = dtype
         self.num_envs = num_envs
@@ -231,6 +246,10 @@ class BatchedControlEnv(EnvBase):
         state, reward, terminated = self.dynamics(tensordict.get("state"), tensordict.get("action"))
         return self._make_step_output(state, tensordict.get("step_count") + 1, reward, terminated)
 
+    def _truncation(self, step_count: torch.Tensor) -> torch.Tensor:
+        """``truncated`` flags of the post-step counts ``step_count`` (the horizon is reached)."""
+        return step_count >= self.max_steps
+
     def _make_step_output(
         self,
         state: torch.Tensor,
@@ -239,7 +258,7 @@ class BatchedControlEnv(EnvBase):
         terminated: torch.Tensor,
     ) -> TensorDictBase:
         """Packs one transition (``step_count`` already incremented) into the "next" TD."""
-        truncated = step_count >= self.max_steps
+        truncated = self._truncation(step_count)
         return TensorDict._new_unsafe(
             {
                 "observation": self._observation(state),

@@ -20,7 +20,7 @@ from numbers import Real
 import torch
 from torch import nn
 
-from torchrl_nsd._validation import check_positive_int, check_positive_real
+from torchrl_nsd._validation import check_positive_int, check_positive_real, check_seed
 
 __all__ = [
     "Schedule",
@@ -80,8 +80,12 @@ class Schedule(nn.Module):
         Returns:
             ``nu(t)`` as a tensor of the default floating dtype with ``t``'s shape.
         """
-        t = torch.as_tensor(t, device=self._device()).to(torch.float64)
-        return self._value(t).to(torch.get_default_dtype())
+        t = torch.as_tensor(t, device=self._device())
+        if t.is_complex() or t.dtype == torch.bool:
+            raise ValueError(f"the clock must be real numbers, got dtype {t.dtype}")
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise ValueError("the clock contains NaN or inf values")
+        return self._value(t.to(torch.float64)).to(torch.get_default_dtype())
 
     def _value(self, t: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
@@ -172,6 +176,8 @@ class ClampedRamp(Schedule):
         onset = check_positive_real("onset", onset, allow_zero=True)
         slope = _check_finite_real("slope", slope)
         duration = check_positive_real("duration", duration, allow_zero=True)
+        if not math.isfinite(slope * duration):
+            raise ValueError(f"the plateau slope * duration must be finite, got {slope!r} * {duration!r}")
         self.register_buffer("onset", torch.tensor(onset, dtype=torch.float64))
         self.register_buffer("slope", torch.tensor(slope, dtype=torch.float64))
         self.register_buffer("duration", torch.tensor(duration, dtype=torch.float64))
@@ -268,7 +274,8 @@ class RandomWalk(Schedule):
     cached lazily up to the largest clock requested so far: ``nu`` is a deterministic
     function of ``(seed, t)``, whatever the order of the calls. The cache is not part
     of the ``state_dict`` (it is rebuilt from ``seed``) and is dropped by
-    ``load_state_dict``.
+    ``load_state_dict``. Clocks beyond ``onset +`` :attr:`max_elapsed` (2**26 ticks, a
+    512 MB cache) raise a :class:`ValueError`.
 
     Args:
         scale: ``sigma``, standard deviation of one increment (``>= 0``).
@@ -286,12 +293,16 @@ class RandomWalk(Schedule):
     """
 
     block_size = 1024
+    #: Largest elapsed clock ``t - onset`` supported (the cached path is 8 bytes per tick).
+    max_elapsed = 2**26
 
     def __init__(self, scale: float, seed: int, onset: int = 0):
         super().__init__()
         scale = check_positive_real("scale", scale, allow_zero=True)
-        seed = check_positive_int("seed", seed, minimum=0)
+        seed = check_seed("seed", seed)
         onset = check_positive_int("onset", onset, minimum=0)
+        if onset > 2**62:  # onset + the clock must fit in int64
+            raise ValueError(f"onset must be at most 2**62, got {onset!r}")
         self.register_buffer("scale", torch.tensor(scale, dtype=torch.float64))
         self.register_buffer("seed", torch.tensor(seed, dtype=torch.int64))
         self.register_buffer("onset", torch.tensor(onset, dtype=torch.int64))
@@ -321,7 +332,12 @@ class RandomWalk(Schedule):
             self._path = torch.cat([self._path, tail])
 
     def _value(self, t: torch.Tensor) -> torch.Tensor:
-        elapsed = torch.clamp(torch.floor(t) - self.onset, min=0).long()
+        elapsed = torch.clamp(torch.floor(t) - self.onset, min=0)
+        if elapsed.numel() and float(elapsed.max()) > self.max_elapsed:
+            raise ValueError(
+                f"RandomWalk supports clocks up to onset + {self.max_elapsed}, got {float(t.max()):g}"
+            )
+        elapsed = elapsed.long()
         if elapsed.numel():
             self._extend(int(elapsed.max()) + 1)
         return self.scale * self._path[elapsed]

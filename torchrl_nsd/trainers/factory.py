@@ -6,6 +6,7 @@ regime learning rate 1e-5, K = 3, α = 0.05, k = 10, drift ν of Eq. 29 on θ̇.
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 
 import torch
@@ -17,12 +18,22 @@ from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.modules import MLP, IndependentNormal, OneHotCategorical, ProbabilisticActor
 from torchrl.trainers import DefaultOptimizationStepper, Trainer
 
-from .._validation import check_choice, check_positive_int, check_positive_real
+from .._validation import (
+    check_bool,
+    check_choice,
+    check_positive_int,
+    check_positive_real,
+    check_probability,
+    check_seed,
+)
+from ..collectors import BatchedRolloutCollector
 from ..envs import ClampedRamp, DriftClockHook, DriftTransform, MountainCarEnv, PendulumEnv
 from ..envs.mountain_car import paper_drift_to_env
+from ..envs.schedules import _check_finite_real
 from ..objectives import GPOMDPLoss
 from .detector import NonStationarityDetector
 from .recorder import IterationRecorder
+from .rng import RNGStateHook
 
 __all__ = ["TrainerConfig", "make_env", "make_policy", "make_trainer", "attach_nsd"]
 
@@ -68,6 +79,9 @@ class TrainerConfig:
             trainer (policy, Adam, collector, detector, drift clock, recorder) here; resume
             with ``trainer.load_from_file(path)``.
         checkpoint_every: save every this many iterations (and at the end).
+        fast_collector: collect with :class:`~torchrl_nsd.collectors.BatchedRolloutCollector`
+            (whole-horizon tensor rollouts: the same batches as torchrl's ``Collector``, ~5x
+            faster) when it supports the env and policy; ``False``: torchrl's ``Collector``.
         extra_hooks: further hooks (objects with ``register(trainer)``) appended after NSD-RL's.
     """
 
@@ -98,6 +112,7 @@ class TrainerConfig:
     num_threads: int | None = 1
     checkpoint_path: str | None = None
     checkpoint_every: int = 10
+    fast_collector: bool = True
     extra_hooks: list = field(default_factory=list)
 
     def __post_init__(self):
@@ -110,12 +125,48 @@ class TrainerConfig:
         check_positive_real("lr", self.lr)
         check_positive_real("regime_lr", self.regime_lr)
         check_positive_real("init_scale", self.init_scale)
+        _check_config_fields(self)
         if self.activation is None:
             self.activation = max(0, int(self.drift_onset) - 50)
 
     @property
     def frames_per_batch(self) -> int:
         return self.num_envs * self.horizon
+
+
+def _check_config_fields(cfg: TrainerConfig) -> None:
+    """The checks of :class:`TrainerConfig` beyond sizes and learning rates (ValueError).
+
+    ``gamma`` and ``betas`` are checked by :class:`GPOMDPLoss` and :class:`torch.optim.Adam`
+    when :func:`make_trainer` builds them.
+    """
+    check_positive_int("window", cfg.window, minimum=2)
+    check_probability("alpha", cfg.alpha)
+    check_positive_int("threshold", cfg.threshold)
+    check_positive_int("num_resamples", cfg.num_resamples)
+    check_positive_int("rearm_after", cfg.rearm_after)
+    check_positive_int("checkpoint_every", cfg.checkpoint_every)
+    check_seed("seed", cfg.seed)
+    check_positive_int("drift_onset", cfg.drift_onset, minimum=0)
+    _check_finite_real("drift_slope", cfg.drift_slope)
+    check_positive_real("drift_duration", cfg.drift_duration, allow_zero=True)
+    if cfg.activation is not None and cfg.activation != "auto":
+        check_positive_int("activation", cfg.activation, minimum=0)
+    if not isinstance(cfg.hidden, (tuple, list)):
+        raise ValueError(f"hidden must be a tuple of layer sizes, got {cfg.hidden!r}")
+    for size in cfg.hidden:
+        check_positive_int("hidden sizes", size)
+    for name in ("drift", "detector", "baseline_regime_lr", "progress_bar", "fast_collector"):
+        if hasattr(cfg, name):
+            check_bool(name, getattr(cfg, name))
+    if cfg.num_threads is not None:
+        check_positive_int("num_threads", cfg.num_threads)
+    if cfg.checkpoint_path is not None and not isinstance(cfg.checkpoint_path, (str, os.PathLike)):
+        raise ValueError(f"checkpoint_path must be a path or None, got {cfg.checkpoint_path!r}")
+    if not isinstance(cfg.extra_hooks, (list, tuple)) or not all(
+        callable(getattr(h, "register", None)) for h in cfg.extra_hooks
+    ):
+        raise ValueError(f"extra_hooks must be a list of hooks with a register(trainer) method, got {cfg.extra_hooks!r}")
 
 
 def make_env(cfg: TrainerConfig) -> EnvBase:
@@ -161,7 +212,9 @@ def attach_nsd(trainer: Trainer, policy, env: EnvBase, cfg: TrainerConfig) -> di
     """Append the NSD-RL hooks to an existing ``trainer`` (the path a TorchRL user takes).
 
     Registers, in this order: the detector (``pre_steps_log``), the iteration recorder
-    (``pre_steps_log``) and the drift clock (``post_steps``). Returns them by name.
+    (``pre_steps_log``), the drift clock (``post_steps``) and the RNG state
+    (:class:`~torchrl_nsd.trainers.rng.RNGStateHook`, checkpointed only, so that a run
+    resumed from a checkpoint continues exactly). Returns them by name.
     """
     hooks = {}
     if cfg.detector:
@@ -190,6 +243,8 @@ def attach_nsd(trainer: Trainer, policy, env: EnvBase, cfg: TrainerConfig) -> di
         clock = DriftClockHook(drift)
         clock.register(trainer)
         hooks["drift_clock"] = clock
+    hooks["rng_state"] = RNGStateHook(env)
+    hooks["rng_state"].register(trainer)
     for hook in cfg.extra_hooks:
         hook.register(trainer)
     return hooks
@@ -252,14 +307,15 @@ def make_trainer(cfg: TrainerConfig | None = None, **overrides) -> tuple[Trainer
     torch.manual_seed(cfg.seed)
     env = make_env(cfg)
     policy = make_policy(env, cfg.hidden, cfg.init_scale)
-    collector = Collector(
-        env,
-        policy,
+    collector_kwargs = dict(
         frames_per_batch=cfg.frames_per_batch,
         total_frames=cfg.frames_per_batch * cfg.iterations,
         reset_at_each_iter=True,  # every row of a batch is a trajectory starting at t = 0
-        auto_register_policy_transforms=False,
     )
+    if cfg.fast_collector and BatchedRolloutCollector.supports(env, policy):
+        collector = BatchedRolloutCollector(env, policy, **collector_kwargs)
+    else:
+        collector = Collector(env, policy, auto_register_policy_transforms=False, **collector_kwargs)
     loss = GPOMDPLoss(policy, gamma=cfg.gamma)
     optimizer = torch.optim.Adam(loss.parameters(), lr=cfg.lr, betas=tuple(cfg.betas))
     trainer = Trainer(
