@@ -1,4 +1,5 @@
-"""Command line: ``torchrl-nsd detect`` (one drifting run) and ``torchrl-nsd tables`` (Tables 1–2)."""
+"""Command line: ``torchrl-nsd detect`` (one drifting run), ``torchrl-nsd tables`` (Tables 1–2) and
+``torchrl-nsd reproduce`` (Table 4 and Figure 1)."""
 from __future__ import annotations
 
 import argparse
@@ -39,6 +40,71 @@ def _add_tables(sub):
     p.add_argument("--tests", type=int, default=100, help="tests per repetition")
     p.add_argument("--num-resamples", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
+
+
+def _add_reproduce(sub):
+    from .experiments.sweep import PAPER_SCENARIOS
+
+    names = ", ".join(f"{s.panel}={s.name}" for s in PAPER_SCENARIOS.values())
+    p = sub.add_parser("reproduce", help="reproduce Table 4 and Figure 1 (multi-seed, resumable)")
+    p.add_argument("--quick", action="store_true", help="scaled-down configurations (minutes on 2 cores)")
+    p.add_argument("--seeds", type=int, default=None, help="seeds per configuration and algorithm (default 50, quick 2)")
+    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: all cores; 0: in-process)")
+    p.add_argument("--backend", choices=["local", "ray"], default="local")
+    p.add_argument("--address", default=None, help="Ray cluster address (ray.init(address=...))")
+    p.add_argument("--out", default=None, help="output folder (default runs/reproduce or runs/reproduce-quick)")
+    p.add_argument("--configs", nargs="+", default=None, metavar="CONFIG",
+                   help=f"configurations by panel letter or name (default all): {names}")
+    p.add_argument("--baseline-regime-lr", action="store_true",
+                   help="give the G(PO)MDP baseline NSD-RL's regime learning rate from the activation on")
+    p.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE", type=_override,
+                   help="override TrainerConfig fields of every run, e.g. --set num_resamples=200 horizon=100")
+    p.add_argument("--no-plots", action="store_true", help="skip Figure 1")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _override(text: str) -> tuple[str, object]:
+    """``FIELD=VALUE`` with VALUE parsed as JSON when it is (numbers, true/false, lists), else a string."""
+    import json
+
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected FIELD=VALUE, got {text!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
+def _reproduce(args) -> int:
+    import time
+
+    from .experiments.reproduce import reproduce
+    from .experiments.sweep import PAPER_SCENARIOS, SweepSpec
+
+    start = time.perf_counter()
+    by_panel = {s.panel: s.name for s in PAPER_SCENARIOS.values()}
+    configs = [by_panel.get(c, c) for c in (args.configs or list(PAPER_SCENARIOS))]
+    seeds = args.seeds if args.seeds is not None else (2 if args.quick else 50)
+    spec = SweepSpec(scenarios=configs, seeds=seeds, quick=args.quick, baseline_regime_lr=args.baseline_regime_lr,
+                     overrides=dict(args.set))
+    out = args.out or ("runs/reproduce-quick" if args.quick else "runs/reproduce")
+    rep = reproduce(spec, out, workers=args.workers, backend=args.backend, address=args.address,
+                    progress=not args.no_progress, plots=not args.no_plots)
+    o = rep.outcome
+    print()
+    print(rep.table4_markdown)
+    print(f"{len(o.runs)} runs: {o.executed} computed, {o.skipped} already done, {len(o.errors)} failed")
+    print(f"per-run results: {rep.files['runs']}/<config hash>.json")
+    print(f"summary: {rep.files['summary']}")
+    print(f"Table 4: {rep.files['table4']}")
+    for path in rep.files["figure1"]:
+        print(f"Figure 1: {path}")
+    print(f"elapsed: {time.perf_counter() - start:.1f} s")
+    if o.errors:
+        print(f"failed runs (see the log above): {', '.join(o.errors)}", file=sys.stderr)
+        return 1
+    return 0
 
 
 def _detect(args) -> int:
@@ -82,9 +148,10 @@ def main(argv=None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     _add_detect(sub)
     _add_tables(sub)
+    _add_reproduce(sub)
     args = parser.parse_args(argv)
     try:
-        return {"detect": _detect, "tables": _tables}[args.command](args)
+        return {"detect": _detect, "tables": _tables, "reproduce": _reproduce}[args.command](args)
     except ValueError as err:
         parser.error(str(err))
     return 2

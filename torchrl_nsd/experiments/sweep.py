@@ -1,0 +1,339 @@
+"""The paper's Section 6 experiments as a resumable multi-seed sweep (Table 4, Figure 1).
+
+A :class:`SweepSpec` lists one :class:`~torchrl_nsd.trainers.TrainerConfig` per
+(configuration, algorithm, seed): the five drifts of Section 6 (four on Pendulum, one on
+Mountain Car), each run by PG-NSD-RL (``detector=True``) and by the vanilla G(PO)MDP baseline
+(``detector=False``), with the Table 3 hyper-parameters and K = 3, α = 0.05, k = 10.
+
+:func:`run_sweep` executes the runs that are not finished yet, in parallel (one process per
+core, or Ray tasks on a cluster), and writes each result atomically to
+``<out>/runs/<config_hash>.json`` as soon as it finishes: re-running skips finished runs, an
+interrupted sweep loses only the runs in flight, and changing any parameter changes the hash,
+so stale results are never reused.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from .._validation import check_choice, check_positive_int
+from ..trainers.factory import TrainerConfig
+from . import _executors
+from .detection import RunResult
+from .scenarios import ALGORITHMS, PAPER_SCENARIOS, Scenario
+
+__all__ = [
+    "Scenario",
+    "PAPER_SCENARIOS",
+    "ALGORITHMS",
+    "RESULT_FORMAT_VERSION",
+    "SweepRun",
+    "SweepSpec",
+    "SweepOutcome",
+    "config_fingerprint",
+    "config_hash",
+    "execute_run",
+    "load_run",
+    "run_sweep",
+]
+
+logger = logging.getLogger(__name__)
+
+RESULT_FORMAT_VERSION = 1
+"""Bump when the meaning or layout of a stored result changes: every hash changes with it."""
+
+# TrainerConfig fields that do not change a run's numbers; every other field (including any
+# field added to TrainerConfig later) enters the hash.
+NON_RESULT_FIELDS = frozenset({"progress_bar", "num_threads", "checkpoint_path", "checkpoint_every", "extra_hooks"})
+
+def _normalise(value):
+    """JSON-ready, with 20 and 20.0 (the same run) spelled the same way."""
+    if isinstance(value, bool) or value is None or isinstance(value, str):
+        return value
+    if isinstance(value, float) and math.isfinite(value) and value.is_integer():
+        return int(value)
+    if isinstance(value, (int, float)):
+        return value
+    if isinstance(value, (list, tuple)):
+        return [_normalise(v) for v in value]
+    if isinstance(value, dict):
+        return {str(k): _normalise(v) for k, v in value.items()}
+    raise ValueError(f"cannot fingerprint a configuration value of type {type(value).__name__}: {value!r}")
+
+
+def config_fingerprint(cfg: TrainerConfig) -> dict:
+    """Every field of ``cfg`` that affects a run's results, plus the code and format versions.
+
+    Raises:
+        ValueError: ``cfg.extra_hooks`` is not empty (arbitrary hooks cannot be fingerprinted).
+    """
+    if cfg.extra_hooks:
+        raise ValueError("a sweep run cannot carry extra_hooks: they would not enter the result hash")
+    from .. import __version__
+
+    fields = {f.name: _normalise(getattr(cfg, f.name)) for f in dataclasses.fields(cfg) if f.name not in NON_RESULT_FIELDS}
+    return {"config": fields, "format_version": RESULT_FORMAT_VERSION, "torchrl_nsd": __version__}
+
+
+def config_hash(cfg: TrainerConfig) -> str:
+    """A stable hash (20 hex digits of SHA-256) of :func:`config_fingerprint`; the run's file name.
+
+    Examples:
+        >>> a, b = TrainerConfig(seed=0), TrainerConfig(seed=1)
+        >>> config_hash(a) == config_hash(TrainerConfig(seed=0)), config_hash(a) == config_hash(b)
+        (True, False)
+    """
+    text = json.dumps(config_fingerprint(cfg), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+@dataclass
+class SweepRun:
+    """One run of a sweep: a configuration, an algorithm and a seed."""
+
+    scenario: str
+    algorithm: str
+    seed: int
+    config: TrainerConfig
+
+    @property
+    def key(self) -> str:
+        return config_hash(self.config)
+
+
+@dataclass
+class SweepSpec:
+    """The runs of the paper's Table 4 / Figure 1 reproduction.
+
+    Args:
+        scenarios: names in :data:`PAPER_SCENARIOS` (default: all five).
+        seeds: a number of seeds (``0 .. n − 1``; paper: 50) or an explicit list.
+        algorithms: names in :data:`ALGORITHMS` (default: PG-NSD-RL and the G(PO)MDP baseline).
+        quick: the scaled-down mode of each :class:`Scenario` (fewer iterations, smaller batches).
+        baseline_regime_lr: give the baseline NSD-RL's learning-rate schedule (1e-5 from the
+            activation on); default: the baseline keeps Adam's 0.005 throughout.
+        overrides: further :class:`TrainerConfig` fields applied to every run (e.g.
+            ``{"num_resamples": 200}``); applied last.
+
+    Examples:
+        >>> spec = SweepSpec(scenarios=["pendulum-e0.2-c20-i300"], seeds=2, quick=True)
+        >>> [(r.algorithm, r.seed, r.config.iterations, r.config.drift_onset) for r in spec.runs()]
+        [('nsd_rl', 0, 120, 80), ('nsd_rl', 1, 120, 80), ('gpomdp', 0, 120, 80), ('gpomdp', 1, 120, 80)]
+    """
+
+    scenarios: Sequence[str] = tuple(PAPER_SCENARIOS)
+    seeds: int | Sequence[int] = 50
+    algorithms: Sequence[str] = tuple(ALGORITHMS)
+    quick: bool = False
+    baseline_regime_lr: bool = False
+    overrides: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.scenarios = tuple(self.scenarios)
+        self.algorithms = tuple(self.algorithms)
+        if not self.scenarios or not self.algorithms:
+            raise ValueError("a sweep needs at least one scenario and one algorithm")
+        for name in self.scenarios:
+            check_choice("scenario", name, set(PAPER_SCENARIOS))
+        for name in self.algorithms:
+            check_choice("algorithm", name, set(ALGORITHMS))
+        known = {f.name for f in dataclasses.fields(TrainerConfig)}
+        for key in self.overrides:
+            check_choice("override", key, known - {"seed", "detector", "extra_hooks"})
+        if isinstance(self.seeds, int):
+            check_positive_int("seeds", self.seeds)
+        else:
+            self.seeds = [check_positive_int("seed", s, minimum=0) for s in self.seeds]
+            if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+                raise ValueError("seeds must be a non-empty list without duplicates")
+
+    def seed_list(self) -> list[int]:
+        return list(range(self.seeds)) if isinstance(self.seeds, int) else list(self.seeds)
+
+    def scenario_config(self, name: str, algorithm: str, seed: int) -> TrainerConfig:
+        """The :class:`TrainerConfig` of one run."""
+        s = PAPER_SCENARIOS[name]
+        kw = dict(
+            env=s.env, drift=True, drift_slope=s.drift_slope, drift_duration=s.drift_duration,
+            drift_onset=s.drift_onset, iterations=s.iterations, activation=max(0, s.drift_onset - 50),
+            window=10, alpha=0.05, threshold=3, seed=seed, detector=ALGORITHMS[algorithm],
+            baseline_regime_lr=self.baseline_regime_lr, progress_bar=False, num_threads=1,
+        )
+        if self.quick:
+            kw.update(s.quick)
+        kw.update(self.overrides)
+        return TrainerConfig(**kw)
+
+    def runs(self) -> list[SweepRun]:
+        """Every run, ordered by scenario, then algorithm, then seed."""
+        return [
+            SweepRun(name, alg, seed, self.scenario_config(name, alg, seed))
+            for name in self.scenarios
+            for alg in self.algorithms
+            for seed in self.seed_list()
+        ]
+
+
+@dataclass
+class SweepOutcome:
+    """What :func:`run_sweep` did.
+
+    Attributes:
+        runs: the runs, in the order given.
+        results: one :class:`RunResult` per run (``None`` where the run failed).
+        executed: runs computed by this call.
+        skipped: runs whose result file already existed.
+        errors: run key → traceback of the runs that failed.
+        seconds: wall-clock time of the call.
+        run_dir: the folder of the per-run JSON files.
+    """
+
+    runs: list[SweepRun]
+    results: list[RunResult | None]
+    executed: int
+    skipped: int
+    errors: dict[str, str]
+    seconds: float
+    run_dir: Path
+
+
+def execute_run(cfg: TrainerConfig) -> dict:
+    """Train one run in the current process (one torch thread) and return its result as a dict.
+
+    The function every backend calls: a local worker process, a Ray task, or the caller itself.
+    """
+    import torch
+
+    from .detection import run
+
+    torch.set_num_threads(1)
+    cfg = dataclasses.replace(cfg, progress_bar=False, num_threads=1)
+    return asdict(run(cfg))
+
+
+def _record(run: SweepRun, result: dict) -> dict:
+    return {
+        "key": run.key,
+        "format_version": RESULT_FORMAT_VERSION,
+        "scenario": run.scenario,
+        "algorithm": run.algorithm,
+        "seed": run.seed,
+        "fingerprint": config_fingerprint(run.config),
+        "result": result,
+    }
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to a temporary file next to ``path``, flush it to disk, then rename it."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "w") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)  # atomic on POSIX and Windows: readers see the old file or the new one
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def load_run(path: str | Path, key: str | None = None) -> RunResult | None:
+    """The :class:`RunResult` stored at ``path``; ``None`` if missing, unreadable or for another key."""
+    path = Path(path)
+    try:
+        record = json.loads(path.read_text())
+        if record.get("format_version") != RESULT_FORMAT_VERSION or (key is not None and record.get("key") != key):
+            return None
+        return RunResult(**record["result"])
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        logger.warning("ignoring unreadable result %s (%s); the run will be recomputed", path, err)
+        return None
+
+
+def run_sweep(
+    runs: SweepSpec | Sequence[SweepRun],
+    out_dir: str | Path,
+    *,
+    workers: int | None = None,
+    backend: str = "local",
+    address: str | None = None,
+    progress: bool = True,
+    ray_init_kwargs: dict | None = None,
+) -> SweepOutcome:
+    """Run every unfinished run of ``runs``; each result goes to ``<out_dir>/runs/<hash>.json``.
+
+    Args:
+        runs: a :class:`SweepSpec` or a list of :class:`SweepRun`.
+        out_dir: output folder (created).
+        workers: local worker processes (default: every available core; ``0``: run in this
+            process, one after another). Ignored by the Ray backend.
+        backend: ``"local"`` (a ``ProcessPoolExecutor`` with the ``spawn`` context) or ``"ray"``.
+        address: Ray cluster address for ``ray.init(address=...)`` (``None``: an already
+            initialised Ray, else a local Ray instance).
+        progress: show a tqdm bar over runs.
+        ray_init_kwargs: further arguments of ``ray.init`` (e.g. ``runtime_env``).
+
+    Returns:
+        A :class:`SweepOutcome`; failed runs are logged, listed in ``errors`` and not written.
+
+    Examples:
+        >>> import tempfile
+        >>> spec = SweepSpec(scenarios=["pendulum-e0.2-c20-i300"], seeds=1, algorithms=["gpomdp"],
+        ...                  overrides=dict(iterations=2, num_envs=4, horizon=5))
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     first = run_sweep(spec, d, workers=0, progress=False)
+        ...     again = run_sweep(spec, d, workers=0, progress=False)
+        >>> (first.executed, again.executed, again.skipped, len(again.results[0].returns))
+        (1, 0, 1, 2)
+    """
+    start = time.perf_counter()
+    check_choice("backend", backend, {"local", "ray"})
+    run_list = runs.runs() if isinstance(runs, SweepSpec) else list(runs)
+    keys = [r.key for r in run_list]
+    if len(set(keys)) != len(keys):
+        raise ValueError("the sweep lists the same configuration twice")
+    run_dir = Path(out_dir) / "runs"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    results: list[RunResult | None] = [load_run(run_dir / f"{k}.json", k) for k in keys]
+    todo = [i for i, res in enumerate(results) if res is None]
+    skipped = len(run_list) - len(todo)
+    errors: dict[str, str] = {}
+    if todo:
+        configs = [run_list[i].config for i in todo]
+        if backend == "ray":
+            stream = _executors.ray_map(execute_run, configs, address=address, init_kwargs=ray_init_kwargs)
+        else:
+            stream = _executors.local_map(execute_run, configs, workers=workers)
+        for j, result, error in _progress(stream, len(run_list), skipped, progress):
+            run = run_list[todo[j]]
+            if error is not None:
+                errors[run.key] = error
+                logger.error("run %s (%s, %s, seed %d) failed:\n%s", run.key, run.scenario, run.algorithm, run.seed, error)
+                continue
+            text = json.dumps(_record(run, result))
+            _write_atomic(run_dir / f"{run.key}.json", text)
+            results[todo[j]] = RunResult(**json.loads(text)["result"])  # as a resumed sweep reads it
+    return SweepOutcome(
+        runs=run_list, results=results, executed=len(todo) - len(errors), skipped=skipped, errors=errors,
+        seconds=time.perf_counter() - start, run_dir=run_dir,
+    )
+
+
+def _progress(stream: Iterator, total: int, initial: int, enabled: bool) -> Iterator:
+    from tqdm.auto import tqdm
+
+    with tqdm(total=total, initial=initial, unit="run", disable=not enabled, desc="sweep") as bar:
+        for item in stream:
+            bar.update(1)
+            yield item
+
