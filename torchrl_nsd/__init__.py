@@ -40,6 +40,7 @@ from .objectives import GPOMDPLoss
 from .trainers import (
     IterationRecorder,
     NonStationarityDetector,
+    RNGStateHook,
     TrainerConfig,
     attach_nsd,
     make_env,
@@ -63,6 +64,7 @@ __all__ = [
     "NonStationarityDetector",
     "PendulumEnv",
     "PerDecisionISEstimator",
+    "RNGStateHook",
     "RandomWalk",
     "Schedule",
     "Sinusoid",

@@ -37,6 +37,8 @@ def first_episode_mask(done: torch.Tensor) -> torch.Tensor:
         tensor([[ True,  True, False],
                 [ True,  True,  True]])
     """
+    if not bool(done[..., :-1].any()):  # common case: a done at most at the last step
+        return torch.ones(done.shape, dtype=torch.bool, device=done.device)
     done = done.to(torch.long)
     # a step is valid iff no done happened strictly before it
     return (done.cumsum(-1) - done) == 0

@@ -57,7 +57,8 @@ def check_finite_tensor(name: str, value: torch.Tensor) -> torch.Tensor:
         value = value.to(torch.get_default_dtype())
     # NaN and ±inf propagate through a sum, so a finite sum means finite entries (one
     # cheap reduction); a non-finite sum may be an overflow: then check element-wise
-    if value.numel() and not bool(value.sum().isfinite()) and not bool(torch.isfinite(value).all()):
+    finite = value.numel() == 0 or bool(value.detach().sum().isfinite())
+    if not finite and not bool(torch.isfinite(value).all()):
         raise ValueError(f"{name} contains NaN or inf values")
     return value
 
@@ -70,7 +71,7 @@ def check_positive_tensor(name: str, value: torch.Tensor) -> torch.Tensor:
         value = value.to(torch.get_default_dtype())
     if value.numel():
         # one reduction for both checks: min and max propagate NaN
-        lo, hi = (float(x) for x in torch.aminmax(value))
+        lo, hi = (float(x) for x in torch.aminmax(value.detach()))
         if not (math.isfinite(lo) and math.isfinite(hi)):
             raise ValueError(f"{name} contains NaN or inf values")
         if not lo > 0:

@@ -19,6 +19,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import distributions as D
 
+from .._trajectories import valid_step_mask
 from .bootstrap import bootstrap_mean_test
 from .target_policy import optimal_target_categorical, optimal_target_gaussian
 
@@ -69,11 +70,14 @@ def _evaluate(policy, params, td: TensorDictBase):
 
 
 def _target_log_prob(kind: str, params: tuple[torch.Tensor, ...], action: torch.Tensor) -> torch.Tensor:
-    if kind == "gaussian":
-        loc, scale = params
+    if kind == "gaussian":  # in float64: (a - μ)² / σ² overflows float32 for wide policies
+        loc, scale = (x.to(torch.float64) for x in params)
+        action = action.to(torch.float64)
         if action.shape != loc.shape and action.shape == loc.shape[:-1]:
             action = action.unsqueeze(-1)
-        return D.Normal(loc, scale).log_prob(action).sum(-1)
+        # π_μ's scale is positive by construction: skip the argument checks (the same
+        # arithmetic as with them); NaN actions are caught by the estimator
+        return D.Normal(loc, scale, validate_args=False).log_prob(action).sum(-1)
     (probs,) = params
     if action.shape == probs.shape:  # one-hot actions
         action = action.argmax(-1)
@@ -119,10 +123,24 @@ def change_test(
         else:  # Eq. 22–24
             target = (optimal_target_categorical(p_new[0], p_old[0]),)
         td = td.copy()
-        td.set(estimator.target_log_prob_key, _target_log_prob(kind, target, td.get(action_key)))
+        target_lp = _target_log_prob(kind, target, td.get(action_key))
+        valid = valid_step_mask(td, estimator.done_key, estimator.mask_key)
+        if bool(((target_lp.isnan() | (target_lp == float("inf"))) & valid.reshape(target_lp.shape)).any()):
+            raise ValueError(
+                "change_test: the target policy π_μ has NaN or +inf log-probabilities (a degenerate "
+                "target scale): the two compared policies are too far apart, too concentrated or "
+                "too wide for importance sampling"
+            )
+        td.set(estimator.target_log_prob_key, target_lp)
         out = estimator(td)
-        estimates.append(out.get(estimator.out_key))
-        ess.append(estimator.effective_sample_size(out.get("log_weight")))
+        pdis = out.get(estimator.out_key)
+        if not bool(torch.isfinite(pdis).all()):
+            raise ValueError(
+                "change_test: the per-decision IS estimates overflow (inf importance weights): the "
+                "two compared policies are too far apart for importance sampling"
+            )
+        estimates.append(pdis)
+        ess.append(estimator.effective_sample_size(out.get(estimator.log_weight_key)))
     res = bootstrap_mean_test(
         estimates[0], estimates[1], alpha=alpha, num_resamples=num_resamples, generator=generator
     )

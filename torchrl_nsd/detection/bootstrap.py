@@ -69,14 +69,12 @@ def _constant_mask(values: torch.Tensor) -> torch.Tensor:
 def _ratio(numerator: torch.Tensor, variance_sum: torch.Tensor) -> torch.Tensor:
     """``numerator / sqrt(variance_sum)`` with the degenerate-variance convention.
 
-    ``0 / 0 -> 0`` and ``c / 0 -> sign(c) * inf``, so the result is never NaN.
+    ``0 / 0 -> 0`` and ``c / 0 -> sign(c) * inf``, so the result is never NaN: IEEE
+    division already gives ``±inf`` for ``c / 0``, and the only NaN (inputs are finite
+    and ``variance_sum >= 0``) is ``0 / 0``, replaced by 0.
     """
-    denominator = variance_sum.sqrt()
-    safe = torch.where(denominator > 0, denominator, torch.ones_like(denominator))
-    degenerate = torch.where(
-        numerator == 0, torch.zeros_like(numerator), numerator.sign() * float("inf")
-    )
-    return torch.where(denominator > 0, numerator / safe, degenerate)
+    out = numerator / variance_sum.sqrt()
+    return out.nan_to_num_(nan=0.0, posinf=float("inf"), neginf=float("-inf"))
 
 
 def _moments(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -85,11 +83,16 @@ def _moments(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     For a constant sample the mean is its first value and the variance is exactly 0,
     so rounding in the sum cannot turn the degenerate ``0 / 0`` case into noise.
     """
+    return _moments_and_mask(values)[:2]
+
+
+def _moments_and_mask(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`_moments` and the :func:`_constant_mask` of ``values``."""
     var, mean = torch.var_mean(values, dim=-1, correction=1)
     constant = _constant_mask(values)
     mean = torch.where(constant, values[..., 0], mean)
-    var = torch.where(constant, torch.zeros_like(var), var)
-    return mean, var
+    var = var.masked_fill(constant, 0.0)
+    return mean, var, constant
 
 
 def _as_sample(name: str, value) -> torch.Tensor:
@@ -145,17 +148,31 @@ def welch_statistic(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return _ratio(mean_x - mean_y, var_x / x.shape[-1] + var_y / y.shape[-1])
 
 
-def _fast_moments(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """One-pass mean and unbiased variance of resamples of a *centred* sample.
+def _resample_moments(
+    dev: torch.Tensor, num_resamples: int, generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and unbiased variance of ``B`` resamples with replacement of each row of ``dev``.
 
-    ``(sum x² - n x̄²) / (n - 1)`` is accurate here because the resampled values are
-    deviations from the original mean (the resample mean is small compared to the
-    spread); it is ~10x faster than ``torch.var_mean``. Clamped at 0 against rounding.
+    Returns two ``[rows, B]`` tensors. The ``[rows, B, n]`` indices are drawn with one
+    ``torch.randint`` call (int32 indices: the same draws as int64, half the memory) and
+    the values picked with one ``index_select`` on the flattened sample, which is faster
+    than ``gather`` on an expanded view. Moments in one pass,
+    ``(Σx² - n x̄²) / (n - 1)``: accurate here because the values are deviations from
+    the original mean (the resample mean is small compared to the spread); several times
+    faster than ``torch.var_mean``. Clamped at 0 against rounding.
     """
-    n = values.shape[-1]
-    total = values.sum(dim=-1)
+    rows, n = dev.shape
+    dtype = torch.int32 if rows * n < 2**31 else torch.int64
+    idx = torch.randint(n, (rows, num_resamples, n), generator=generator, device=dev.device,
+                        dtype=dtype)
+    if rows > 1:
+        idx += torch.arange(0, rows * n, n, device=dev.device, dtype=dtype).view(rows, 1, 1)
+    star = dev.reshape(-1).index_select(0, idx.view(-1)).view(idx.shape)
+    del idx
+    total = star.sum(dim=-1)
     mean = total / n
-    var = ((values * values).sum(dim=-1) - total * mean).clamp_min(0.0) / (n - 1)
+    sumsq = star.square_().sum(dim=-1)
+    var = sumsq.sub_(total * mean).clamp_min_(0.0).div_(n - 1)
     return mean, var
 
 
@@ -168,17 +185,11 @@ def _bootstrap_statistics(
     of step 2 is ``z̃ = dev_z + x̄``; the common shift ``x̄`` cancels in the numerator
     and does not change the variances, so it is never added (no rounding from it).
     """
-    rows, n = dev_x.shape
-    m = dev_y.shape[-1]
-    device = dev_x.device
-    # Step 3: independent resampling with replacement, one index draw per sample.
-    idx_x = torch.randint(n, (rows, num_resamples, n), generator=generator, device=device)
-    idx_y = torch.randint(m, (rows, num_resamples, m), generator=generator, device=device)
-    star_x = torch.gather(dev_x.unsqueeze(-2).expand(rows, num_resamples, n), -1, idx_x)
-    star_y = torch.gather(dev_y.unsqueeze(-2).expand(rows, num_resamples, m), -1, idx_y)
-    mean_x, var_x = _fast_moments(star_x)
-    mean_y, var_y = _fast_moments(star_y)
-    return _ratio(mean_x - mean_y, var_x / n + var_y / m)
+    n, m = dev_x.shape[-1], dev_y.shape[-1]
+    # Step 3: independent resampling with replacement, one index draw per sample (x first)
+    mean_x, var_x = _resample_moments(dev_x, num_resamples, generator)
+    mean_y, var_y = _resample_moments(dev_y, num_resamples, generator)
+    return _ratio(mean_x.sub_(mean_y), var_x.div_(n).add_(var_y.div_(m)))
 
 
 def bootstrap_mean_test(
@@ -236,14 +247,14 @@ def bootstrap_mean_test(
     n, m = x.shape[-1], y.shape[-1]
 
     # Step 1: observed Welch statistic.
-    mean_x, var_x = _moments(x)
-    mean_y, var_y = _moments(y)
+    mean_x, var_x, const_x = _moments_and_mask(x)
+    mean_y, var_y, const_y = _moments_and_mask(y)
     t_obs = _ratio(mean_x - mean_y, var_x / n + var_y / m)
 
     # Step 2: centre both samples (shift to the combined mean, which cancels later).
     # Constant samples are centred to exact zeros so their resamples stay degenerate.
-    dev_x = torch.where(_constant_mask(x).unsqueeze(-1), 0.0, x - mean_x.unsqueeze(-1))
-    dev_y = torch.where(_constant_mask(y).unsqueeze(-1), 0.0, y - mean_y.unsqueeze(-1))
+    dev_x = (x - mean_x.unsqueeze(-1)).masked_fill_(const_x.unsqueeze(-1), 0.0)
+    dev_y = (y - mean_y.unsqueeze(-1)).masked_fill_(const_y.unsqueeze(-1), 0.0)
     dev_x = dev_x.reshape(-1, n)
     dev_y = dev_y.reshape(-1, m)
     t_flat = t_obs.reshape(-1, 1)

@@ -29,6 +29,9 @@ __all__ = ["WindowedCUSUM", "arl0", "expected_delay", "threshold_for_arl0"]
 
 _ROLES = ("idle", "store", "test")
 
+#: Largest threshold :func:`threshold_for_arl0` searches (reached only for ``alpha >= 0.5``).
+MAX_THRESHOLD = 100_000
+
 
 def _expected_tests_to_level(threshold: int, a: float) -> float:
     """``E[N_K] = sum_{j<K} (1/a) sum_{i<=j} r^i`` for the reflected ±1 walk (Eq. 27)."""
@@ -77,8 +80,9 @@ def threshold_for_arl0(target: float, alpha: float, *, count_alarm_step: bool = 
     """Smallest threshold ``K`` whose :func:`arl0` is at least ``target``.
 
     Runs in ``O(K)``: ``K = O(log target)`` for ``alpha < 0.5``; for the (unusual) sizes
-    ``alpha >= 0.5`` the run length grows only polynomially in ``K`` and the search is
-    slower, but ``arl0(K) >= K`` bounds the answer by ``ceil(target)``.
+    ``alpha >= 0.5`` the run length grows only polynomially (``alpha = 0.5``) or linearly
+    (``alpha > 0.5``) in ``K``, so a huge target needs a huge ``K``: a :class:`ValueError`
+    is raised when the answer would exceed :data:`MAX_THRESHOLD`.
 
     Args:
         target: desired average run length under H0 (expected tests to a false alarm), > 0.
@@ -98,6 +102,11 @@ def threshold_for_arl0(target: float, alpha: float, *, count_alarm_step: bool = 
     offset = 1.0 if count_alarm_step else 0.0
     step, total, threshold = 0.0, 0.0, 0
     while threshold == 0 or total + offset < target:
+        if threshold >= MAX_THRESHOLD:
+            raise ValueError(
+                f"an ARL0 of {target:g} tests needs a threshold above {MAX_THRESHOLD} at alpha={alpha:g}; "
+                "lower alpha or the target"
+            )
         step = (1.0 + (1.0 - alpha) * step) / alpha  # T_j, see _expected_tests_to_level
         total += step
         threshold += 1

@@ -28,11 +28,13 @@ def _as_tensor(name: str, value) -> torch.Tensor:
 
 def _broadcast(names: tuple[str, ...], tensors: tuple[torch.Tensor, ...]) -> list[torch.Tensor]:
     """Broadcast ``tensors`` together, raising ValueError naming them when impossible."""
-    try:
-        shape = torch.broadcast_shapes(*(t.shape for t in tensors))
-    except RuntimeError as err:
-        shapes = ", ".join(f"{n}={tuple(t.shape)}" for n, t in zip(names, tensors))
-        raise ValueError(f"{', '.join(names)} must be broadcastable, got {shapes}") from err
+    shape = tensors[0].shape
+    if any(t.shape != shape for t in tensors[1:]):  # torch.broadcast_shapes is slow-ish
+        try:
+            shape = torch.broadcast_shapes(*(t.shape for t in tensors))
+        except RuntimeError as err:
+            shapes = ", ".join(f"{n}={tuple(t.shape)}" for n, t in zip(names, tensors))
+            raise ValueError(f"{', '.join(names)} must be broadcastable, got {shapes}") from err
     if len(shape) == 0:
         raise ValueError(
             f"{', '.join(names)} must have a last (event) dimension [..., d], got scalars"
@@ -40,7 +42,8 @@ def _broadcast(names: tuple[str, ...], tensors: tuple[torch.Tensor, ...]) -> lis
     dtype = tensors[0].dtype
     for t in tensors[1:]:
         dtype = torch.promote_types(dtype, t.dtype)
-    return [t.to(dtype).expand(shape) for t in tensors]
+    return [t if t.dtype == dtype and t.shape == shape else t.to(dtype).expand(shape)
+            for t in tensors]
 
 
 def log_d2_gaussian(loc, scale, loc_b, scale_b) -> torch.Tensor:

@@ -22,6 +22,15 @@ from torchrl_nsd.detection.renyi import _as_tensor, _broadcast, _check_probs
 __all__ = ["optimal_target_gaussian", "optimal_target_categorical"]
 
 _ARMIJO_C1 = 1e-4
+# default tolerances on λ² (see optimal_target_gaussian): the final Newton step from
+# λ² <= tol leaves an error of ~tol/2 in σ units (nearby policies); ~6e-8 is float32's
+# own rounding
+_TOL_FLOAT64 = 1e-10
+_TOL_LOW_PRECISION = 1e-7
+# Newton steps from points whose squared decrement λ² is at most this are taken without
+# the Armijo test: there the full step decreases F by ≈ λ²/2 (relative error O(λ)), and
+# the test would only cost an evaluation of F
+_ARMIJO_SKIP = 1e-6
 _FRACTION_TO_BOUNDARY = 0.99
 _MAX_BACKTRACKS = 60
 
@@ -30,7 +39,8 @@ def _log_d2_terms(mu, v, m, q, c=None):
     """Per-dimension ℓ = log d2_j and its first/second derivatives in (μ_j, v_j).
 
     ℓ = log q - ½ log v - ½ log c + δ²/c with c = 2q - v, δ = μ - m (Sec. 4.1); ``c``
-    may be passed when it is known more accurately than ``2q - v``.
+    may be passed when it is known more accurately than ``2q - v``. (Used by the dual
+    fallback; the Newton iterations use the fused :func:`_newton_direction`.)
     """
     if c is None:
         c = 2.0 * q - v
@@ -46,88 +56,229 @@ def _log_d2_terms(mu, v, m, q, c=None):
     return ell, g_mu, g_v, h_mm, h_mv, h_vv
 
 
-def _objective(mu, v, m1, q1, m2, q2):
+class _Problem:
+    """Per-state constants of F for a set of states.
+
+    ``flat`` (one action dimension) stores every per-dimension tensor with shape ``[n]``
+    instead of ``[n, 1]``: the sums over dimensions are then no-ops and the per-state
+    weights need no broadcasting, which saves a large share of the elementwise work.
+    """
+
+    __slots__ = ("m1", "m2", "two_q1", "two_q2", "v_max", "log_q12", "flat")
+
+    def __init__(self, m1, two_q1, m2, two_q2, v_max, log_q12, flat):
+        self.m1, self.m2, self.two_q1, self.two_q2 = m1, m2, two_q1, two_q2
+        self.v_max, self.log_q12, self.flat = v_max, log_q12, flat
+
+    @classmethod
+    def build(cls, m1, q1, m2, q2, flat):
+        two_q1, two_q2 = 2.0 * q1, 2.0 * q2
+        # v_max = 2 min(σ1², σ2²) (Eq. 15); v_max - v is exactly min(c1, c2)
+        return cls(m1, two_q1, m2, two_q2, torch.minimum(two_q1, two_q2), (q1 / q2).log_(), flat)
+
+    def select(self, idx):
+        pick = [x.index_select(0, idx) for x in (self.m1, self.two_q1, self.m2, self.two_q2,
+                                                  self.v_max, self.log_q12)]
+        return _Problem(*pick, self.flat)
+
+    def rowsum(self, x):
+        return x if self.flat else x.sum(-1)
+
+    def col(self, x):
+        return x if self.flat else x.unsqueeze(-1)
+
+
+def _log_d2_parts(mu, v, pb):
+    """The per-dimension pieces of ``L_i = log d2(π‖π_i)`` shared by F and its derivatives.
+
+    Per dimension ``ℓ_i = log q_i - ½ log(v c_i) + δ_i²/c_i`` with ``c_i = 2q_i - v`` and
+    ``δ_i = μ - m_i`` (Sec. 4.1). Returns ``r = L1 - L2`` per state (which sets the
+    softmax weights, and is computed without the ``log v`` terms that cancel), the
+    per-dimension ``c_i``, ``1/c_i``, ``δ_i/c_i`` and ``δ_i²/c_i``.
+    """
+    c1 = pb.two_q1 - v
+    c2 = pb.two_q2 - v
+    ic1, ic2 = c1.reciprocal(), c2.reciprocal()
+    d1 = mu - pb.m1
+    d2 = mu - pb.m2
+    dc1, dc2 = d1 * ic1, d2 * ic2
+    e1, e2 = d1.mul_(dc1), d2.mul_(dc2)  # δ_i²/c_i (overwrites δ_i)
+    # ℓ1 - ℓ2 = log(q1/q2) + δ1²/c1 - δ2²/c2 - ½ log(c1/c2)
+    r = pb.rowsum(torch.add(pb.log_q12, e1).sub_(e2).sub_((c1 * ic2).log_(), alpha=0.5))
+    return r, c1, c2, ic1, ic2, dc1, dc2, e2
+
+
+def _weights(r):
+    """Softmax weights ``(w1, w2) = (sigmoid(r), sigmoid(-r))`` of ``(L1, L2)``, r = L1 - L2."""
+    return torch.sigmoid(r), torch.sigmoid(r.neg())
+
+
+def _log_sum(r, w1, w2, v, c2, e2, pb):
+    """``F = log(e^{L1} + e^{L2}) = L2 + max(r, 0) - log max(w1, w2)``, ``log max(w) ∈ [-log 2, 0]``."""
+    log_q2 = (0.5 * pb.two_q2).log_()
+    big2 = pb.rowsum(log_q2.add_(e2).sub_((v * c2).log_(), alpha=0.5))
+    return big2.add_(r.clamp_min(0.0)).sub_(torch.maximum(w1, w2).log_())
+
+
+def _objective(mu, v, pb):
     """F = log(d2(π‖π1) + d2(π‖π2)) per state; d2 of a diagonal Gaussian is Π_j d2_j."""
-    ell1 = (q1.log() - 0.5 * v.log() - 0.5 * (2.0 * q1 - v).log()
-            + (mu - m1).square() / (2.0 * q1 - v)).sum(-1)
-    ell2 = (q2.log() - 0.5 * v.log() - 0.5 * (2.0 * q2 - v).log()
-            + (mu - m2).square() / (2.0 * q2 - v)).sum(-1)
-    return torch.logaddexp(ell1, ell2)
+    r, _, c2, _, _, _, _, e2 = _log_d2_parts(mu, v, pb)
+    return _log_sum(r, *_weights(r), v, c2, e2, pb)
 
 
-def _newton_direction(mu, v, m1, q1, m2, q2):
-    """Objective, gradient and Newton direction of F at (μ, v), all states at once.
+def _newton_direction(mu, v, pb, *, with_f=True):
+    """Objective, Newton direction and slope of F at (μ, v), all states at once.
 
     ∇F = Σ_i w_i ∇L_i and ∇²F = Σ_i w_i H_i + w1 w2 (g1 - g2)(g1 - g2)ᵀ with softmax
     weights w of (L1, L2); the first term is block-diagonal (one 2x2 block per action
-    dimension), the second has rank one and is handled by Sherman-Morrison.
+    dimension), the second has rank one (see :func:`_newton_step_of`). Returns
+    ``(F, p_μ, p_v, gᵀp, v_max - v)`` (the room left below the bound of Eq. 15, for the
+    fraction-to-boundary rule); ``F`` is None unless ``with_f``.
     """
-    l1, gm1, gv1, hmm1, hmv1, hvv1 = _log_d2_terms(mu, v, m1, q1)
-    l2, gm2, gv2, hmm2, hmv2, hvv2 = _log_d2_terms(mu, v, m2, q2)
-    big_l1, big_l2 = l1.sum(-1), l2.sum(-1)
-    f = torch.logaddexp(big_l1, big_l2)
-    w1 = torch.sigmoid(big_l1 - big_l2).unsqueeze(-1)
-    w2 = torch.sigmoid(big_l2 - big_l1).unsqueeze(-1)
-    g_mu = w1 * gm1 + w2 * gm2
-    g_v = w1 * gv1 + w2 * gv2
-    a = w1 * hmm1 + w2 * hmm2
-    b = w1 * hmv1 + w2 * hmv2
-    e = w1 * hvv1 + w2 * hvv2
-    inv_det = 1.0 / (a * e - b.square())
-    s = (w1 * w2).sqrt()
-    u_mu = s * (gm1 - gm2)
-    u_v = s * (gv1 - gv2)
+    r, c1, c2, ic1, ic2, dc1, dc2, e2 = _log_d2_parts(mu, v, pb)
+    w1, w2 = _weights(r)
+    f = _log_sum(r, w1, w2, v, c2, e2, pb) if with_f else None
+    inv_v = v.reciprocal()
+    w1c, w2c = pb.col(w1), pb.col(w2)
+    p1, p2 = w1c * ic1, w2c * ic2  # w_i / c_i
+    s1, s2 = w1c * dc1, w2c * dc2  # w_i δ_i / c_i
+    # derivatives of w1 ℓ1 + w2 ℓ2 per dimension (w1 + w2 = 1), see _log_d2_terms
+    pp = p1 + p2
+    g_mu = (s1 + s2).mul_(2.0)
+    g_v = torch.addcmul(torch.addcmul((pp - inv_v).mul_(0.5), s1, dc1), s2, dc2)
+    a = pp.mul_(2.0)
+    b = torch.addcmul(s1 * ic1, s2, ic2).mul_(2.0)
+    e = torch.addcmul(p1.mul_(ic1), p2, ic2).add_(inv_v.square_()).mul_(0.5)
+    e.addcmul_(s1.mul_(dc1), ic1, value=2.0).addcmul_(s2.mul_(dc2), ic2, value=2.0)
+    # rank-one term: u = g1 - g2 per dimension
+    u_mu = (dc1 - dc2).mul_(2.0)
+    u_v = torch.addcmul(torch.addcmul((ic1 - ic2).mul_(0.5), dc1, dc1), dc2, dc2, value=-1.0)
+    p_mu, p_v, slope = _newton_step_of(w1.mul_(w2), g_mu, g_v, a, b, e, u_mu, u_v, pb)
+    return f, p_mu, p_v, slope, pb.v_max - v
+
+
+def _newton_step_of(ww, g_mu, g_v, a, b, e, u_mu, u_v, pb):
+    """``p = -(A + ww u uᵀ)⁻¹ g`` and the slope ``gᵀp = -λ²`` (overwrites its inputs).
+
+    ``A`` is block-diagonal with one 2x2 block ``[[a, b], [b, e]]`` per action dimension,
+    ``u = (u_μ, u_v)`` and ``ww = w1 w2`` per state. One action dimension: one 2x2 system
+    per state, solved exactly; otherwise Sherman-Morrison, O(d).
+    """
+    if pb.flat:
+        wu_mu, wu_v = ww * u_mu, ww.mul_(u_v)
+        a.addcmul_(wu_mu, u_mu)
+        b.addcmul_(wu_mu, u_v)
+        e.addcmul_(wu_v, u_v)
+        inv_det = torch.addcmul(a * e, b, b, value=-1.0).reciprocal_()
+        p_mu = torch.addcmul(b * g_v, e, g_mu, value=-1.0).mul_(inv_det)
+        p_v = torch.addcmul(b.mul_(g_mu), a, g_v, value=-1.0).mul_(inv_det)
+        slope = g_mu.mul_(p_mu).addcmul_(g_v, p_v)
+        return p_mu, p_v, slope
+    s = pb.col(ww.sqrt_())
+    u_mu.mul_(s)
+    u_v.mul_(s)
+    inv_det = torch.addcmul(a * e, b, b, value=-1.0).reciprocal_()
     # A⁻¹(-g) and A⁻¹u block by block
-    x_mu = (-e * g_mu + b * g_v) * inv_det
-    x_v = (-a * g_v + b * g_mu) * inv_det
-    y_mu = (e * u_mu - b * u_v) * inv_det
-    y_v = (a * u_v - b * u_mu) * inv_det
+    x_mu = torch.addcmul(b * g_v, e, g_mu, value=-1.0).mul_(inv_det)
+    x_v = torch.addcmul(b * g_mu, a, g_v, value=-1.0).mul_(inv_det)
+    y_mu = torch.addcmul(e * u_mu, b, u_v, value=-1.0).mul_(inv_det)
+    y_v = torch.addcmul(a * u_v, b, u_mu, value=-1.0).mul_(inv_det)
     # Sherman-Morrison: (A + uuᵀ)⁻¹r = A⁻¹r - A⁻¹u (uᵀA⁻¹r) / (1 + uᵀA⁻¹u)
-    u_x = (u_mu * x_mu + u_v * x_v).sum(-1, keepdim=True)
-    u_y = (u_mu * y_mu + u_v * y_v).sum(-1, keepdim=True)
-    coef = u_x / (1.0 + u_y)
-    p_mu = x_mu - coef * y_mu
-    p_v = x_v - coef * y_v
-    slope = (g_mu * p_mu + g_v * p_v).sum(-1)  # gᵀp = -λ² (Newton decrement)
-    return f, p_mu, p_v, slope
+    u_x = torch.addcmul(u_mu * x_mu, u_v, x_v).sum(-1, keepdim=True)
+    u_y = torch.addcmul(u_mu * y_mu, u_v, y_v).sum(-1, keepdim=True).add_(1.0)
+    coef = u_x.div_(u_y)
+    p_mu = x_mu.sub_(coef * y_mu)
+    p_v = x_v.sub_(coef * y_v)
+    slope = g_mu.mul_(p_mu).addcmul_(g_v, p_v).sum(-1)
+    return p_mu, p_v, slope
 
 
-def _newton_step(mu, v, m1, q1, m2, q2, v_max, *, tol):
-    """One damped Newton iteration for a batch of states.
+def _max_step(v, p_v, room, pb):
+    """Fraction-to-boundary step length: keep 0 < v + α p_v < v_max (Eq. 15).
 
-    Returns ``(μ, v, continuing, stalled)``: ``stalled`` marks states whose line search
-    found no decrease although their Newton decrement is still above ``tol``.
+    ``room = v_max - v``. The largest feasible α is ``1 / max_j rate_j`` with
+    ``rate = max(-p_v / v, p_v / room)`` (one of the two is >= 0); returns
+    ``min(1, 0.99 / rate)`` per state.
     """
-    f, p_mu, p_v, slope = _newton_direction(mu, v, m1, q1, m2, q2)
-    # fraction to boundary: keep 0 < v + α p_v < v_max in every dimension (Eq. 15)
-    limit = torch.where(p_v < 0, v / (-p_v), (v_max - v) / p_v)
-    limit = torch.where(p_v == 0, torch.full_like(limit, float("inf")), limit)
-    alpha = (_FRACTION_TO_BOUNDARY * limit.amin(-1)).clamp(max=1.0)
-    # states already within tol of the optimum take the (feasible) Newton step and stop:
-    # their Armijo test would only compare float64 rounding errors
-    small = -slope <= tol
-    accepted = small.clone()
-    # Armijo backtracking for the others; each round evaluates only the states still
-    # searching
-    searching = ~small
-    for _ in range(_MAX_BACKTRACKS):
+    rate = torch.maximum(p_v / v.neg(), p_v / room)
+    if not pb.flat:
+        rate = rate.amax(-1)
+    return rate.clamp_(min=_FRACTION_TO_BOUNDARY).reciprocal_().mul_(_FRACTION_TO_BOUNDARY)
+
+
+def _start_and_direction(m1, q1, m2, q2, pb):
+    """Starting point near the optimum for close policies, and the Newton direction there.
+
+    F = log 2 + (L1 + L2)/2 + O((L1 - L2)²), so for nearby policies (the common case:
+    consecutive iterates of a slowly learning policy) the optimum is close to the
+    minimiser of L1 + L2 (weights w = ½ in ``_dual_solve``), which separates over the
+    dimensions. With μ profiled out (the 1/c-weighted mean) its v solves
+    ``-1/v + ½(1/c1 + 1/c2) + 2Δ²/(c1 + c2)² = 0``; for Δ = m1 - m2 = 0 this is the
+    smaller root ``v_a = 8 q1 q2 / (3s + sqrt(9s² - 32 q1 q2))``, s = q1 + q2, of a
+    quadratic (``9s² - 32 q1 q2 = 9(q1 - q2)² + 4 q1 q2``), and the Δ² term is taken into
+    account to first order, ``v0 = v_a / (1 + Δ²/(4 v_a))`` (which also stays inside the
+    domain for distant policies); ``μ0 = m2 + Δ c2 / (c1 + c2)``. The error is O(ε³) for
+    policies at distance ε, against O(ε) for the plain ``v = min σ_i²`` and
+    precision-weighted mean: for the typical change between two iterations the first
+    Newton step already reaches the tolerance.
+
+    At this point ``δ_i / c_i = ∓Δ / (c1 + c2) = ∓k`` exactly, which simplifies the
+    derivatives of :func:`_newton_direction` (same formulas with ``δ1/c1 = -k``,
+    ``δ2/c2 = k`` and ``w1 + w2 = 1``) and spares the cancellation in ``μ0 - m_i``.
+    Returns ``(μ0, v0, p_μ, p_v, gᵀp, v_max - v0)``.
+    """
+    p4 = 4.0 * q1 * q2
+    dq = q1 - q2
+    v_a = (2.0 * p4) / torch.addcmul(p4, dq, dq, value=9.0).sqrt_().add_(q1 + q2, alpha=3.0)
+    delta = m1 - m2
+    t = 4.0 * v_a
+    v = v_a.mul_(t).div_(torch.addcmul(t, delta, delta))  # v_a / (1 + Δ²/(4 v_a))
+    c1, c2 = pb.two_q1 - v, pb.two_q2 - v
+    k = delta.div_(c1 + c2)  # Δ / (c1 + c2)
+    mu = torch.addcmul(m2, k, c2)  # (m1 c2 + m2 c1) / (c1 + c2)
+    ic1, ic2 = c1.reciprocal(), c2.reciprocal()
+    k2 = k * k
+    # r = L1 - L2 = log(q1/q2) + δ1²/c1 - δ2²/c2 - ½ log(c1/c2), δ1²/c1 - δ2²/c2 = 2k²(q1 - q2)
+    r = pb.rowsum(torch.addcmul(pb.log_q12, k2, dq, value=2.0).sub_(c1.mul_(ic2).log_(), alpha=0.5))
+    w1, w2 = _weights(r)
+    inv_v = v.reciprocal()
+    w1c, w2c = pb.col(w1), pb.col(w2)
+    p1, p2 = w1c * ic1, w2c * ic2  # w_i / c_i
+    pp = p1 + p2
+    g_mu = k.mul(w2c - w1c).mul_(2.0)  # 2 (w1 δ1/c1 + w2 δ2/c2)
+    g_v = (pp - inv_v).mul_(0.5).add_(k2)
+    b = (p2 - p1).mul_(k).mul_(2.0)
+    e = torch.addcmul(p1.mul_(ic1), p2, ic2).add_(inv_v.square_()).mul_(0.5)
+    a = pp.mul_(2.0)
+    e.addcmul_(k2, a)  # + 2k² (w1/c1 + w2/c2)
+    u_mu = k.mul_(-4.0)
+    u_v = ic1.sub_(ic2).mul_(0.5)
+    p_mu, p_v, slope = _newton_step_of(w1.mul_(w2), g_mu, g_v, a, b, e, u_mu, u_v, pb)
+    return mu, v, p_mu, p_v, slope, pb.v_max - v
+
+
+def _backtrack(mu0, v0, p_mu, p_v, f0, slope, alpha, pb):
+    """Armijo backtracking (α halved) from (μ0, v0) for states whose first trial failed.
+
+    Returns ``(μ, v, accepted)``; states never accepted stay at (μ0, v0).
+    """
+    accepted = torch.zeros_like(f0, dtype=torch.bool)
+    searching = torch.ones_like(accepted)
+    for _ in range(_MAX_BACKTRACKS - 1):
         idx = searching.nonzero().squeeze(-1)
         if idx.numel() == 0:
             break
-        sel = [x.index_select(0, idx) for x in (mu, v, p_mu, p_v, m1, q1, m2, q2)]
-        mu_s, v_s, pm_s, pv_s, m1_s, q1_s, m2_s, q2_s = sel
+        alpha.index_copy_(0, idx, 0.5 * alpha.index_select(0, idx))
+        sub = pb.select(idx)
         a_s = alpha.index_select(0, idx)
-        a = a_s.unsqueeze(-1)
-        f_new = _objective(mu_s + a * pm_s, v_s + a * pv_s, m1_s, q1_s, m2_s, q2_s)
-        ok = f_new <= f.index_select(0, idx) + _ARMIJO_C1 * a_s * slope.index_select(0, idx)
+        a = sub.col(a_s)
+        f_new = _objective(torch.addcmul(mu0.index_select(0, idx), a, p_mu.index_select(0, idx)),
+                           torch.addcmul(v0.index_select(0, idx), a, p_v.index_select(0, idx)), sub)
+        ok = f_new <= f0.index_select(0, idx) + _ARMIJO_C1 * a_s * slope.index_select(0, idx)
         accepted.index_copy_(0, idx, ok)
         searching.index_copy_(0, idx, ~ok)
-        alpha.index_copy_(0, idx, torch.where(ok, a_s, 0.5 * a_s))
-    step = accepted.unsqueeze(-1)
-    a = alpha.unsqueeze(-1)
-    mu = torch.where(step, mu + a * p_mu, mu)
-    v = torch.where(step, v + a * p_v, v)
-    return mu, v, accepted & ~small, ~accepted
+    a = pb.col(torch.where(accepted, alpha, torch.zeros_like(alpha)))
+    return torch.addcmul(mu0, a, p_mu), torch.addcmul(v0, a, p_v), accepted
 
 
 def _dual_solve(m1, q1, m2, q2, *, max_iter):
@@ -214,22 +365,33 @@ def _dual_inner(z, w, w_c, v_max, off1, off2, delta2, *, max_iter):
 
 
 def optimal_target_gaussian(
-    loc1, scale1, loc2, scale2, *, max_iter: int = 50, tol: float = 1e-10
+    loc1, scale1, loc2, scale2, *, max_iter: int = 50, tol: float | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Diagonal Gaussian π_μ = argmin d2(π‖π1) + d2(π‖π2), for every state (Eq. 14, 15).
 
     Minimises ``F = log(d2(π‖π1) + d2(π‖π2))``, jointly strictly convex in
     ``(μ, v = σ²)`` and infinite at the boundary ``v → 0`` or ``v → 2 min(σ1², σ2²)`` of
     Eq. 15, so the unique minimiser is interior. The action dimensions are coupled
-    because ``d2 = Π_j d2_j``. Damped Newton: start at ``v0 = min σ_i²`` and the
-    precision-weighted mean, fraction-to-boundary rule (0.99) and Armijo backtracking;
-    all states advance in parallel and each stops once its squared Newton decrement
-    ``λ² = -gᵀp`` is at most ``tol`` (after taking that last step). Realistic states
-    converge in a handful of iterations. For very distant policies ``F`` is nearly
-    ``max(L1, L2)`` and Newton on ``F`` crawls along a sharp curved valley; states that
-    have not converged after ``max_iter`` iterations, or whose line search stalls, are
-    solved instead through the equivalent one-dimensional dual problem (see
-    ``_dual_solve``). Computation is in float64; the result carries no gradient.
+    because ``d2 = Π_j d2_j``. Damped Newton (see ``_newton_solve``): start at the
+    minimiser of ``L1 + L2`` (``_start_and_direction``, exact for identical policies and
+    O(ε³) off for policies at distance ε), fraction-to-boundary rule (0.99) and Armijo
+    backtracking; all states advance in parallel and each stops once its squared Newton
+    decrement ``λ² = -gᵀp`` is at most ``tol`` (after taking that last step). For nearby
+    policies (consecutive iterates of a slowly learning policy) one Newton step is
+    usually enough; realistic states converge in a handful of iterations. For very
+    distant policies ``F`` is nearly ``max(L1, L2)`` and Newton on ``F`` crawls along a
+    sharp curved valley; states that have not converged after ``max_iter`` iterations,
+    or whose line search stalls, are solved instead through the equivalent
+    one-dimensional dual problem (see ``_dual_solve``). Computation is in float64; the
+    result carries no gradient.
+
+    Any π_μ gives a valid test (optimality only lowers the variance of the IS
+    estimates), so the default ``tol`` follows the precision of the result: the last
+    Newton step from ``λ² <= tol`` leaves an error of about ``tol / 2`` in σ units for
+    nearby policies (quadratic convergence), so ``1e-10`` for float64 results and
+    ``1e-7`` for float32 (or lower precision) results, whose own rounding (~6e-8) is of
+    the same size: measured within ~3 float32 ulps of the exact optimum (1 with 1e-10),
+    F within 2e-13 relative of its minimum, from close to very distant policies.
 
     Args:
         loc1: means of behaviour policy 1, shape ``[..., d]``.
@@ -237,7 +399,8 @@ def optimal_target_gaussian(
         loc2: means of behaviour policy 2, broadcastable.
         scale2: standard deviations of policy 2 (> 0), broadcastable.
         max_iter: maximum number of Newton iterations on ``F`` before the dual fallback.
-        tol: stopping threshold on the squared Newton decrement.
+        tol: stopping threshold on the squared Newton decrement; None (default): 1e-10
+            for float64 results, 1e-7 otherwise.
 
     Returns:
         ``(loc, scale)`` of π_μ, both of the broadcast shape ``[..., d]`` and of the
@@ -256,7 +419,8 @@ def optimal_target_gaussian(
         [-0.3487, 4.8461]
     """
     max_iter = check_positive_int("max_iter", max_iter)
-    tol = check_positive_real("tol", tol)
+    if tol is not None:
+        tol = check_positive_real("tol", tol)
     loc1 = check_finite_tensor("loc1", _as_tensor("loc1", loc1))
     scale1 = check_positive_tensor("scale1", _as_tensor("scale1", scale1))
     loc2 = check_finite_tensor("loc2", _as_tensor("loc2", loc2))
@@ -265,40 +429,125 @@ def optimal_target_gaussian(
         ("loc1", "scale1", "loc2", "scale2"), (loc1, scale1, loc2, scale2)
     )
     out_dtype, shape = loc1.dtype, loc1.shape
+    if tol is None:
+        tol = _TOL_FLOAT64 if out_dtype == torch.float64 else _TOL_LOW_PRECISION
     d = shape[-1]
     if loc1.numel() == 0:
         return loc1.detach().clone(), scale1.detach().clone()
     m1, m2 = (x.detach().to(torch.float64).reshape(-1, d) for x in (loc1, loc2))
     q1, q2 = (x.detach().to(torch.float64).reshape(-1, d).square() for x in (scale1, scale2))
-    v_max = 2.0 * torch.minimum(q1, q2)  # Eq. 15: σ² < 2 min(σ1², σ2²)
+    flat = d == 1
+    if flat:  # one action dimension: work on [n] tensors (see _Problem)
+        m1, q1, m2, q2 = (x.view(-1) for x in (m1, q1, m2, q2))
+    mu, v = _newton_solve(m1, q1, m2, q2, flat, max_iter=max_iter, tol=tol)
+    if flat:
+        m1, q1, m2, q2, mu, v = (x.view(-1, 1) for x in (m1, q1, m2, q2, mu, v))
+    return mu.reshape(shape).to(out_dtype), v.sqrt().reshape(shape).to(out_dtype)
 
-    # start: v0 = min σ_i², μ0 = precision-weighted mean
-    v = torch.minimum(q1, q2)
-    mu = (m1 / q1 + m2 / q2) / (1.0 / q1 + 1.0 / q2)
-    active = torch.ones(m1.shape[0], dtype=torch.bool, device=m1.device)
-    failed = torch.zeros_like(active)
-    for _ in range(max_iter):
-        # work on the states that have not converged yet (per-state convergence masks)
-        idx = active.nonzero().squeeze(-1)
-        if idx.numel() == 0:
+
+def _newton_solve(m1, q1, m2, q2, flat, *, max_iter, tol):
+    """Damped Newton on F for all states, then the dual fallback where it fails.
+
+    Every iteration computes the Newton direction and the squared decrement λ² at the
+    current point of the states still active (at the starting point, together with it:
+    :func:`_start_and_direction`), and takes the fraction-to-boundary step.
+    States with ``λ² <= tol`` stop after that step. For the others the step is
+    tentative: its Armijo condition is checked at the next iteration, whose F at the
+    new point comes with the direction, and the rare states that fail it are moved back
+    and backtracked (:func:`_backtrack`): the accepted iterates are those of a classical
+    Armijo line search that tries the full step first, at one evaluation per iteration
+    instead of two in the common case. Steps from points with ``λ² <= _ARMIJO_SKIP`` are
+    not checked at all (deep in the region of quadratic convergence, where the full step
+    decreases F by about λ²/2): then F itself is never computed. Convergence is still
+    decided by the decrement at the final point only. While every state is active no
+    indexing is done at all; once some have converged, the others are compacted.
+    """
+    pb = _Problem.build(m1, q1, m2, q2, flat)
+    mu_a, v_a, p_mu, p_v, slope, room = _start_and_direction(m1, q1, m2, q2, pb)
+    n = mu_a.shape[0]
+    device = mu_a.device
+    failed = None  # states handed to the dual fallback (bool mask once there are some)
+    mu = v = None  # results, allocated when the first states stop
+    idx = None  # global indices of the active states; None: all of them
+    # point, direction, F (None: not computed), slope, α and λ² of the last step, while
+    # the next iteration has to check its Armijo condition for some states
+    pending = None
+    f = None
+    for it in range(max_iter):
+        if it:  # the direction at the starting point comes with it
+            f, p_mu, p_v, slope, room = _newton_direction(mu_a, v_a, pb, with_f=pending is not None)
+        if pending is not None:
+            mu0, v0, pm0, pv0, f0, slope0, alpha0, lam0 = pending
+            if f0 is None:
+                f0 = _objective(mu0, v0, pb)
+            bound = torch.addcmul(f0, alpha0, slope0, value=_ARMIJO_C1)
+            bound.masked_fill_(lam0 <= _ARMIJO_SKIP, float("inf"))  # unchecked steps
+            excess = f - bound
+            if not float(excess.amax()) <= 0.0:  # some tentative steps fail (or NaN)
+                bad = (~(excess <= 0.0)).nonzero().squeeze(-1)
+                sub = pb.select(bad)
+                mu_b, v_b, ok = _backtrack(
+                    *(x.index_select(0, bad) for x in (mu0, v0, pm0, pv0, f0, slope0, alpha0)), sub
+                )
+                mu_a.index_copy_(0, bad, mu_b)
+                v_a.index_copy_(0, bad, v_b)
+                for full, part in zip((f, p_mu, p_v, slope, room), _newton_direction(mu_b, v_b, sub)):
+                    full.index_copy_(0, bad, part)
+                # stalled line search (no decrease although λ² > tol): stop these states
+                # here and hand them to the dual fallback
+                stalled = bad[~ok]
+                slope.index_fill_(0, stalled, 0.0)
+                if failed is None:
+                    failed = torch.zeros(n, dtype=torch.bool, device=device)
+                failed.index_fill_(0, stalled if idx is None else idx.index_select(0, stalled), True)
+        alpha = _max_step(v_a, p_v, room, pb)
+        lam2_max = -float(slope.amin())  # max λ²; NaN if any λ² is NaN
+        lam2 = None if lam2_max <= min(tol, _ARMIJO_SKIP) else slope.neg()
+        pending = None if lam2_max <= _ARMIJO_SKIP else (mu_a, v_a, p_mu, p_v, f, slope, alpha, lam2)
+        a = pb.col(alpha)
+        mu_a = torch.addcmul(mu_a, a, p_mu)
+        v_a = torch.addcmul(v_a, a, p_v)
+        # states within tol of the optimum take this (feasible) Newton step and stop
+        keep = None if lam2_max <= tol else (~(lam2 <= tol)).nonzero().squeeze(-1)
+        if keep is not None and keep.numel() == mu_a.shape[0]:
+            continue  # every state goes on: no indexing at all
+        # some (or all) states stop: store the active states, keep those going on
+        if idx is None:
+            mu, v = mu_a, v_a
+        else:
+            mu.index_copy_(0, idx, mu_a)
+            v.index_copy_(0, idx, v_a)
+        if keep is None:
+            idx = None
             break
-        params = [x.index_select(0, idx) for x in (m1, q1, m2, q2, v_max)]
-        mu_a, v_a, still, stalled = _newton_step(
-            mu.index_select(0, idx), v.index_select(0, idx), *params, tol=tol
-        )
-        mu.index_copy_(0, idx, mu_a)
-        v.index_copy_(0, idx, v_a)
-        active.index_copy_(0, idx, still)
-        failed.index_copy_(0, idx, stalled)
+        idx = keep if idx is None else idx.index_select(0, keep)
+        pb = pb.select(keep)
+        mu_a, v_a = mu_a.index_select(0, keep), v_a.index_select(0, keep)
+        if pending is not None:
+            pending = tuple(None if x is None else x.index_select(0, keep) for x in pending)
+    else:  # max_iter reached: the states still active go to the dual fallback
+        if idx is None:
+            mu, v = mu_a, v_a
+            idx = torch.arange(n, device=device)
+        else:
+            mu.index_copy_(0, idx, mu_a)
+            v.index_copy_(0, idx, v_a)
+        if failed is None:
+            failed = torch.zeros(n, dtype=torch.bool, device=device)
+        failed.index_fill_(0, idx, True)
     # states where Newton on F did not converge (distant policies: F is then nearly
     # max(L1, L2) with a sharp curved valley) are solved through the dual problem
-    idx = (active | failed).nonzero().squeeze(-1)
-    if idx.numel() > 0:
-        mu_a, v_a = _dual_solve(*(x.index_select(0, idx) for x in (m1, q1, m2, q2)),
-                                max_iter=max(max_iter, 100))
-        mu.index_copy_(0, idx, mu_a)
-        v.index_copy_(0, idx, v_a)
-    return mu.reshape(shape).to(out_dtype), v.sqrt().reshape(shape).to(out_dtype)
+    if failed is not None:
+        idx = failed.nonzero().squeeze(-1)
+        sel = [x.index_select(0, idx) for x in (m1, q1, m2, q2)]
+        if flat:
+            sel = [x.unsqueeze(-1) for x in sel]
+        mu_d, v_d = _dual_solve(*sel, max_iter=max(max_iter, 100))
+        if flat:
+            mu_d, v_d = mu_d.squeeze(-1), v_d.squeeze(-1)
+        mu.index_copy_(0, idx, mu_d)
+        v.index_copy_(0, idx, v_d)
+    return mu, v
 
 
 def optimal_target_categorical(probs1, probs2) -> torch.Tensor:

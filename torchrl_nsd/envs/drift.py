@@ -27,7 +27,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.transforms import Compose, Transform
 from torchrl.trainers import TrainerHookBase
 
-from torchrl_nsd._validation import check_choice, check_positive_int
+from torchrl_nsd._validation import check_choice, check_key, check_positive_int
 from torchrl_nsd.envs.schedules import _check_finite_real
 
 __all__ = ["DriftTransform", "DriftClockHook", "CLOCKS"]
@@ -40,7 +40,7 @@ _DRIFT_DTYPE = torch.float32
 
 def _strip_next(key: NestedKey, name: str) -> NestedKey:
     """``("next", k)`` -> ``k``: transforms address entries of the ``"next"`` tensordict."""
-    key = unravel_key(key)
+    key = check_key(name, key)
     if isinstance(key, tuple) and key[0] == "next":
         key = unravel_key(key[1:]) if len(key) > 1 else "next"
     if key == "next":

@@ -14,9 +14,9 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from tensordict.utils import unravel_key
 
 from torchrl_nsd._trajectories import valid_step_mask
+from torchrl_nsd._validation import check_key
 
 __all__ = ["PerDecisionISEstimator"]
 
@@ -37,17 +37,21 @@ def _step_values(td: TensorDictBase, key, name: str) -> torch.Tensor:
     return value
 
 
-def _log_sum_signed(log_abs: torch.Tensor, positive: torch.Tensor, dim: int) -> torch.Tensor:
-    """``Σ ± exp(log_abs)`` over ``dim``, stable: inf only when the sum itself overflows."""
-    neg_inf = torch.full_like(log_abs, float("-inf"))
-    lse_pos = torch.logsumexp(torch.where(positive, log_abs, neg_inf), dim=dim)
-    lse_neg = torch.logsumexp(torch.where(positive, neg_inf, log_abs), dim=dim)
-    top = torch.maximum(lse_pos, lse_neg)
-    empty = top == float("-inf")
-    top_safe = torch.where(empty, torch.zeros_like(top), top)
-    diff = (lse_pos - top_safe).exp() - (lse_neg - top_safe).exp()  # in [-1, 1]
-    mag = (top_safe + diff.abs().log()).exp()  # exp(-inf) = 0 when diff == 0
-    return torch.where(empty, torch.zeros_like(top), diff.sign() * mag)
+def _weighted_sum(cum: torch.Tensor, reward: torch.Tensor) -> torch.Tensor:
+    """``Σ_t exp(cum_t) r_t`` over the last dim, stable: inf only when the sum itself overflows.
+
+    The terms with ``r_t != 0`` are rescaled by their largest log-weight ``M``:
+    ``Σ_t exp(cum_t) r_t = ± exp(M + log|S|)`` with ``S = Σ_t exp(cum_t - M) r_t``, whose
+    terms are bounded by ``|r_t|``. Terms with ``r_t = 0`` (padding included) are masked
+    out before the exponential, so a huge weight on a zero reward neither overflows nor
+    sets the scale. A row without any such term sums to 0.
+    """
+    z = cum.masked_fill(reward == 0, float("-inf"))
+    top = z.amax(dim=-1, keepdim=True)
+    top = top.masked_fill(top == float("-inf"), 0.0)  # no term: every exp below is 0
+    total = z.sub_(top).exp_().mul_(reward).sum(dim=-1)
+    # ±exp(M + log|S|): exp(-inf) = 0 when S == 0; overflows only with the sum itself
+    return total.sign() * total.abs().log_().add_(top.squeeze(-1)).exp_()
 
 
 class PerDecisionISEstimator(TensorDictModuleBase):
@@ -108,14 +112,16 @@ class PerDecisionISEstimator(TensorDictModuleBase):
             "out_key": out_key,
             "log_weight_key": log_weight_key,
         }
-        keys = {}
-        for name, key in names.items():
-            try:
-                keys[name] = unravel_key(key)
-            except Exception as err:  # tensordict raises several types for bad keys
-                raise ValueError(
-                    f"{name} must be a string or a tuple of strings, got {key!r}"
-                ) from err
+        keys = {name: check_key(name, key) for name, key in names.items()}
+        inputs = ("target_log_prob_key", "behaviour_log_prob_key", "reward_key", "done_key", "mask_key")
+        for group in (inputs, ("out_key", "log_weight_key")):
+            for i, a in enumerate(group):
+                for b in group[i + 1 :]:
+                    ka, kb = ((k,) if isinstance(k, str) else k for k in (keys[a], keys[b]))
+                    if len(ka) != len(kb) and ka[: len(kb)] == kb[: len(ka)]:
+                        raise ValueError(
+                            f"{a}={keys[a]!r} and {b}={keys[b]!r} clash: one is nested inside the other"
+                        )
         if keys["out_key"] == keys["log_weight_key"]:
             raise ValueError("out_key and log_weight_key must differ")
         self.target_log_prob_key = keys["target_log_prob_key"]
@@ -148,19 +154,25 @@ class PerDecisionISEstimator(TensorDictModuleBase):
         out_dtype = torch.promote_types(reward.dtype, torch.promote_types(lp_t.dtype, lp_b.dtype))
         if not out_dtype.is_floating_point:
             out_dtype = torch.get_default_dtype()
-        lp_t, lp_b, reward = (x.to(torch.float64) for x in (lp_t, lp_b, reward))
-        checks = (
-            (self.target_log_prob_key, lp_t.isnan() | (lp_t == float("inf"))),
-            (self.behaviour_log_prob_key, ~lp_b.isfinite()),
-            (self.reward_key, ~reward.isfinite()),
-        )
-        for key, bad in checks:
-            if bool((bad & valid).any()):
-                raise ValueError(f"entry {key!r} contains NaN or inf values in valid steps")
-        zero = torch.zeros((), dtype=torch.float64, device=reward.device)
-        # padded steps: log-ratio 0 and reward 0 (where() also drops NaN garbage there)
-        log_ratio = torch.where(valid, lp_t - torch.where(valid, lp_b, zero), zero)
-        reward = torch.where(valid, reward, zero)
+        # float64 differences (lp_b is promoted exactly inside the subtraction)
+        log_ratio = lp_t.to(torch.float64) - lp_b
+        reward = reward.to(torch.float64)
+        # fast path: finite sums mean finite entries (NaN and inf propagate, and a finite
+        # log-ratio means two finite log-probs), and then nothing is invalid; otherwise
+        # look at the valid steps of each entry
+        if not bool((log_ratio.sum() + reward.sum()).isfinite()):
+            checks = (
+                (self.target_log_prob_key, lp_t.isnan() | (lp_t == float("inf"))),
+                (self.behaviour_log_prob_key, ~lp_b.isfinite()),
+                (self.reward_key, ~reward.isfinite()),
+            )
+            for key, bad in checks:
+                if bool((bad & valid).any()):
+                    raise ValueError(f"entry {key!r} contains NaN or inf values in valid steps")
+        # padded steps: log-ratio 0 and reward 0 (masked_fill also drops NaN garbage there)
+        if not bool(valid.all()):
+            log_ratio.masked_fill_(~valid, 0.0)
+            reward = reward.masked_fill(~valid, 0.0)
         return log_ratio, reward, out_dtype
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
@@ -175,14 +187,7 @@ class PerDecisionISEstimator(TensorDictModuleBase):
         """
         log_ratio, reward, out_dtype = self._inputs(td)
         cum = log_ratio.cumsum(-1)  # log Π_{t'≤t} π_μ/π_b (Eq. 4, per decision)
-        # PDIS_j = Σ_t exp(cum_t) r_t = Σ_t ±exp(cum_t + log|r_t|); r_t = 0 terms vanish
-        nonzero = reward != 0
-        log_abs = torch.where(
-            nonzero,
-            cum + torch.where(nonzero, reward.abs(), torch.ones_like(reward)).log(),
-            torch.full_like(cum, float("-inf")),
-        )
-        pdis = _log_sum_signed(log_abs, reward > 0, dim=-1)
+        pdis = _weighted_sum(cum, reward)  # PDIS_j = Σ_t exp(cum_t) r_t
         out = TensorDict({}, batch_size=td.batch_size[:-1], device=td.device)
         out.set(self.out_key, pdis.to(out_dtype))
         out.set(self.log_weight_key, cum[..., -1].to(out_dtype))

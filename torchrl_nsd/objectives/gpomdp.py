@@ -22,7 +22,7 @@ from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import _maybe_get_or_select, _sum_td_features
 
 from torchrl_nsd._trajectories import _squeeze_trailing, valid_step_mask
-from torchrl_nsd._validation import check_choice, check_positive_real
+from torchrl_nsd._validation import check_bool, check_choice, check_positive_real
 
 __all__ = ["GPOMDPLoss", "reverse_cumsum"]
 
@@ -195,7 +195,7 @@ class GPOMDPLoss(LossModule):
             raise ValueError(f"gamma must be a number in [0, 1], got {gamma!r}")
         if baseline is not None:
             check_choice("baseline", baseline, _BASELINES[1:])
-        self._functional = functional
+        self._functional = check_bool("functional", functional)
         super().__init__()
         self.baseline = baseline
         reduction = "mean" if reduction is None else reduction

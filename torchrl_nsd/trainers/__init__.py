@@ -2,11 +2,13 @@
 from .detector import NonStationarityDetector, reset_adam
 from .factory import TrainerConfig, attach_nsd, make_env, make_policy, make_trainer
 from .recorder import IterationRecorder
+from .rng import RNGStateHook
 
 __all__ = [
     "NonStationarityDetector",
     "reset_adam",
     "IterationRecorder",
+    "RNGStateHook",
     "TrainerConfig",
     "attach_nsd",
     "make_env",

@@ -21,7 +21,7 @@ from tensordict.nn import ProbabilisticTensorDictModule
 from torchrl.trainers import TrainerHookBase
 
 from .._trajectories import valid_step_mask
-from .._validation import check_positive_int, check_positive_real, check_probability
+from .._validation import check_key, check_positive_int, check_positive_real, check_probability, check_seed
 from ..detection.batch_test import change_test
 from ..detection.cusum import WindowedCUSUM, threshold_for_arl0
 from ..estimators import PerDecisionISEstimator
@@ -46,6 +46,19 @@ def _behaviour_log_prob_key(policy):
         if isinstance(module, ProbabilisticTensorDictModule) and module.return_log_prob:
             return module.log_prob_key
     return None
+
+
+def _as_tensordict(value, batch_size) -> TensorDictBase:
+    """A stored batch or parameter set as a TensorDict.
+
+    A TorchRL :class:`~torchrl.checkpoint.Checkpoint` round-trips the TensorDicts nested in a
+    hook's state dict as plain nested dicts, which lose their batch size: rebuild them.
+    """
+    if isinstance(value, TensorDictBase):
+        return value
+    if batch_size is None:  # a state dict written before the batch size was saved
+        return TensorDict(value, batch_size=[]).auto_batch_size_(batch_dims=2)
+    return TensorDict(value, batch_size=[int(s) for s in batch_size])
 
 
 def _set_lr(optimizer: torch.optim.Optimizer, lr: float) -> None:
@@ -134,9 +147,15 @@ class NonStationarityDetector(TrainerHookBase):
             adapt_lr = check_positive_real("adapt_lr", adapt_lr)
         if optimizer is not None:
             self._check_adam(optimizer)
+        if isinstance(on_detection, str) or not isinstance(on_detection, Sequence):
+            raise ValueError(f"on_detection must be a list of callables, got {on_detection!r}")
         for cb in on_detection:
             if not callable(cb):
                 raise ValueError(f"on_detection entries must be callable, got {cb!r}")
+        if estimator is not None and not isinstance(estimator, PerDecisionISEstimator):
+            raise ValueError(f"estimator must be a PerDecisionISEstimator, got {type(estimator).__name__}")
+        action_key = check_key("action_key", action_key)
+        seed = check_seed("seed", seed)
         self.policy = policy
         self.alpha = alpha
         self.threshold = threshold
@@ -192,7 +211,14 @@ class NonStationarityDetector(TrainerHookBase):
     def _mean_return(self, batch: TensorDictBase) -> float:
         reward = self.estimator_reward(batch)
         mask = valid_step_mask(batch, self.estimator.done_key, self.estimator.mask_key)
-        return float((reward * mask).sum() / batch.shape[0])
+        reward = torch.where(mask, reward, torch.zeros((), dtype=reward.dtype))  # padding may hold garbage
+        total = reward.sum()
+        if not bool(torch.isfinite(reward).all()):
+            raise ValueError(
+                f"NSD-RL iteration {self.iteration}: the batch's {self.estimator.reward_key!r} holds NaN "
+                "or inf values in valid steps (a broken env?); the change test needs finite rewards"
+            )
+        return float(total / batch.shape[0])
 
     def estimator_reward(self, batch: TensorDictBase) -> torch.Tensor:
         reward = batch.get(self.estimator.reward_key)
@@ -265,6 +291,12 @@ class NonStationarityDetector(TrainerHookBase):
                 generator=self.generator,
                 action_key=self.action_key,
             )
+            if min(res.ess_new, res.ess_old) < 2.0:
+                logger.warning(
+                    "NSD-RL iteration %d: degenerate change test (effective sample size %.3g < 2): "
+                    "the compared policies are too far apart for importance sampling, so this "
+                    "test carries no information", i, min(res.ess_new, res.ess_old),
+                )
             alarm = self.cusum.update(i, res.reject)  # Eq. 25–26
             record.update(
                 pvalue=res.pvalue,
@@ -313,7 +345,8 @@ class NonStationarityDetector(TrainerHookBase):
             "armed_once": self._armed_once,
             "adapt_lr": self.adapt_lr,
             "buffer": {
-                int(k): {"batch": b, "params": p} for k, (b, p) in self._buffer.items()
+                int(k): {"batch": b, "params": p, "batch_size": list(b.batch_size)}
+                for k, (b, p) in self._buffer.items()
             },
         }
 
@@ -327,7 +360,8 @@ class NonStationarityDetector(TrainerHookBase):
         self._armed_once = bool(state_dict["armed_once"])
         self.adapt_lr = state_dict["adapt_lr"]
         self._buffer = {
-            int(k): (v["batch"], v["params"]) for k, v in state_dict["buffer"].items()
+            int(k): (_as_tensordict(v["batch"], v.get("batch_size")), _as_tensordict(v["params"], []))
+            for k, v in state_dict["buffer"].items()
         }
         # the learning rate follows the restored phase (armed: regime, adapting: adapt_lr)
         if self.optimizer is not None:

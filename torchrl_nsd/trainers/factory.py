@@ -122,8 +122,9 @@ class TrainerConfig:
         if self.horizon is None:
             self.horizon = 200 if self.env == "pendulum" else 500
         check_positive_int("horizon", self.horizon)
-        check_positive_real("lr", self.lr)
-        check_positive_real("regime_lr", self.regime_lr)
+        for name in ("lr", "regime_lr"):  # Adam step sizes; beyond 1 they overflow float32 updates
+            if check_positive_real(name, getattr(self, name)) > 1.0:
+                raise ValueError(f"{name} must be in (0, 1], got {getattr(self, name)!r}")
         check_positive_real("init_scale", self.init_scale)
         _check_config_fields(self)
         if self.activation is None:
@@ -292,8 +293,8 @@ def make_trainer(cfg: TrainerConfig | None = None, **overrides) -> tuple[Trainer
         **overrides: fields of :class:`TrainerConfig` to change.
 
     Returns:
-        ``(trainer, hooks)`` where ``hooks`` maps ``"detector"``, ``"recorder"`` and
-        ``"drift_clock"`` to the registered hooks.
+        ``(trainer, hooks)`` where ``hooks`` maps ``"detector"``, ``"recorder"``,
+        ``"drift_clock"`` and ``"rng_state"`` to the registered hooks (and ``"policy"``).
 
     Examples:
         >>> trainer, hooks = make_trainer(iterations=2, num_envs=4, horizon=10, progress_bar=False)
