@@ -44,7 +44,16 @@ def _expected_tests_to_level(threshold: int, a: float) -> float:
     for _ in range(threshold):
         step = (1.0 + (1.0 - a) * step) / a
         total += step
+        if total == math.inf:  # a < 0.5: T_j grows geometrically and overflows within ~1e4 terms
+            break
     return total
+
+
+def _check_threshold(threshold) -> int:
+    threshold = check_positive_int("threshold", threshold)
+    if threshold > MAX_THRESHOLD:  # the run-length formulas loop over the K levels
+        raise ValueError(f"threshold must be at most {MAX_THRESHOLD}, got {threshold!r}")
+    return threshold
 
 
 def arl0(threshold: int, alpha: float, *, count_alarm_step: bool = False) -> float:
@@ -56,7 +65,7 @@ def arl0(threshold: int, alpha: float, *, count_alarm_step: bool = False) -> flo
     alarm state as one more step and equals this value ``+ 1``.
 
     Args:
-        threshold: change-detection threshold ``K >= 1``.
+        threshold: change-detection threshold ``1 <= K <= MAX_THRESHOLD``.
         alpha: size (type I error) of each test, in ``(0, 1)``.
         count_alarm_step: if True, return the paper's convention of Eq. 27 (``+ 1``).
 
@@ -68,7 +77,7 @@ def arl0(threshold: int, alpha: float, *, count_alarm_step: bool = False) -> flo
     >>> arl0(3, 0.05, count_alarm_step=True)
     8041.0
     """
-    threshold = check_positive_int("threshold", threshold)
+    threshold = _check_threshold(threshold)
     alpha = check_probability("alpha", alpha)
     if not isinstance(count_alarm_step, bool):
         raise ValueError(f"count_alarm_step must be a bool, got {count_alarm_step!r}")
@@ -121,7 +130,7 @@ def expected_delay(threshold: int, power: float) -> float:
     least ``K`` (reached for ``power = 1``) and infinite for ``power = 0``.
 
     Args:
-        threshold: change-detection threshold ``K >= 1``.
+        threshold: change-detection threshold ``1 <= K <= MAX_THRESHOLD``.
         power: probability that one test rejects, in ``[0, 1]``.
 
     Returns:
@@ -130,7 +139,7 @@ def expected_delay(threshold: int, power: float) -> float:
     >>> expected_delay(3, 0.5), round(expected_delay(3, 0.8), 2), expected_delay(3, 1.0)
     (12.0, 4.45, 3.0)
     """
-    threshold = check_positive_int("threshold", threshold)
+    threshold = _check_threshold(threshold)
     ok = isinstance(power, Real) and not isinstance(power, bool) and 0.0 <= float(power) <= 1.0
     if not ok:
         raise ValueError(f"power must be a number in the closed interval [0, 1], got {power!r}")
