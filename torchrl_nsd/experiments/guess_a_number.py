@@ -71,8 +71,8 @@ class GuessANumber:
 
     Examples:
         >>> task = GuessANumber()
-        >>> float(task.reward(torch.tensor(-4.0)))  # 1 / (10 √(2π))
-        0.03989422804014327
+        >>> round(float(task.reward(torch.tensor(-4.0))), 6)  # 1 / (10 √(2π))
+        0.039894
     """
 
     target: float = -4.0
