@@ -20,14 +20,6 @@ from torchrl_nsd.trainers.detector import reset_adam
 N, T = 40, 6
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _policy(seed=0):
     torch.manual_seed(seed)
     return make_policy(PendulumEnv(num_envs=2))

@@ -60,14 +60,6 @@ from torchrl_nsd.trainers.rng import RNGStateHook, find_generators
 N, T = 20, 5  # synthetic batches: N trajectories of T steps
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 # --------------------------------------------------------------------------- helpers
 def _policy(seed=0):
     torch.manual_seed(seed)
