@@ -46,6 +46,15 @@ def _broadcast(names: tuple[str, ...], tensors: tuple[torch.Tensor, ...]) -> lis
             for t in tensors]
 
 
+def _check_gaussian_pair(names, values):
+    """Validate ``(loc, scale, loc', scale')`` (finite means, positive scales) and broadcast them."""
+    checked = tuple(
+        (check_positive_tensor if j % 2 else check_finite_tensor)(n, _as_tensor(n, v))
+        for j, (n, v) in enumerate(zip(names, values))
+    )
+    return _broadcast(names, checked)
+
+
 def log_d2_gaussian(loc, scale, loc_b, scale_b) -> torch.Tensor:
     """Log of ``d2(N(loc, diag(scale²)) || N(loc_b, diag(scale_b²)))``.
 
@@ -76,11 +85,7 @@ def log_d2_gaussian(loc, scale, loc_b, scale_b) -> torch.Tensor:
         >>> round(float(out.exp()), 6)
         1.284025
     """
-    loc = check_finite_tensor("loc", _as_tensor("loc", loc))
-    scale = check_positive_tensor("scale", _as_tensor("scale", scale))
-    loc_b = check_finite_tensor("loc_b", _as_tensor("loc_b", loc_b))
-    scale_b = check_positive_tensor("scale_b", _as_tensor("scale_b", scale_b))
-    loc, scale, loc_b, scale_b = _broadcast(
+    loc, scale, loc_b, scale_b = _check_gaussian_pair(
         ("loc", "scale", "loc_b", "scale_b"), (loc, scale, loc_b, scale_b)
     )
     v = scale.square()

@@ -12,12 +12,10 @@ from __future__ import annotations
 import torch
 
 from torchrl_nsd._validation import (
-    check_finite_tensor,
     check_positive_int,
     check_positive_real,
-    check_positive_tensor,
 )
-from torchrl_nsd.detection.renyi import _as_tensor, _broadcast, _check_probs
+from torchrl_nsd.detection.renyi import _broadcast, _check_gaussian_pair, _check_probs
 
 __all__ = ["optimal_target_gaussian", "optimal_target_categorical"]
 
@@ -421,11 +419,7 @@ def optimal_target_gaussian(
     max_iter = check_positive_int("max_iter", max_iter)
     if tol is not None:
         tol = check_positive_real("tol", tol)
-    loc1 = check_finite_tensor("loc1", _as_tensor("loc1", loc1))
-    scale1 = check_positive_tensor("scale1", _as_tensor("scale1", scale1))
-    loc2 = check_finite_tensor("loc2", _as_tensor("loc2", loc2))
-    scale2 = check_positive_tensor("scale2", _as_tensor("scale2", scale2))
-    loc1, scale1, loc2, scale2 = _broadcast(
+    loc1, scale1, loc2, scale2 = _check_gaussian_pair(
         ("loc1", "scale1", "loc2", "scale2"), (loc1, scale1, loc2, scale2)
     )
     out_dtype, shape = loc1.dtype, loc1.shape
