@@ -23,7 +23,13 @@ from .._trajectories import valid_step_mask
 from .bootstrap import bootstrap_mean_test
 from .target_policy import optimal_target_categorical, optimal_target_gaussian
 
-__all__ = ["ChangeTestResult", "change_test", "policy_distribution_params"]
+__all__ = [
+    "BatchedChangeTestResult",
+    "ChangeTestResult",
+    "change_test",
+    "change_test_from_distributions",
+    "policy_distribution_params",
+]
 
 
 @dataclass
@@ -114,10 +120,83 @@ def change_test(
         generator: random generator of the bootstrap.
         action_key: where the actions are stored.
     """
-    estimates, ess = [], []
+    evaluated = []
     for td in (batch_new, batch_old):
         kind, p_new = _evaluate(policy, params_new, td)
         _, p_old = _evaluate(policy, params_old, td)
+        evaluated.append((p_new, p_old))
+    res = change_test_from_distributions(
+        kind, evaluated[0], evaluated[1], batch_new, batch_old, estimator=estimator, alpha=alpha,
+        num_resamples=num_resamples, generator=generator, action_key=action_key,
+    )
+    return ChangeTestResult(
+        reject=bool(res.reject),
+        statistic=float(res.statistic),
+        pvalue=float(res.pvalue),
+        estimate_new=float(res.estimate_new),
+        estimate_old=float(res.estimate_old),
+        ess_new=float(res.ess_new),
+        ess_old=float(res.ess_old),
+    )
+
+
+@dataclass
+class BatchedChangeTestResult:
+    """:class:`ChangeTestResult` of many tests at once: tensors of the batches' leading shape."""
+
+    reject: torch.Tensor
+    statistic: torch.Tensor
+    pvalue: torch.Tensor
+    estimate_new: torch.Tensor
+    estimate_old: torch.Tensor
+    ess_new: torch.Tensor
+    ess_old: torch.Tensor
+
+    def __getitem__(self, index: int) -> ChangeTestResult:
+        """The result of one test of the batch (flat index over the leading dimensions)."""
+        return ChangeTestResult(
+            reject=bool(self.reject.reshape(-1)[index]),
+            **{
+                name: float(getattr(self, name).reshape(-1)[index])
+                for name in ("statistic", "pvalue", "estimate_new", "estimate_old", "ess_new", "ess_old")
+            },
+        )
+
+
+def change_test_from_distributions(
+    kind: str,
+    on_new: tuple[tuple[torch.Tensor, ...], tuple[torch.Tensor, ...]],
+    on_old: tuple[tuple[torch.Tensor, ...], tuple[torch.Tensor, ...]],
+    batch_new: TensorDictBase,
+    batch_old: TensorDictBase,
+    *,
+    estimator,
+    alpha: float = 0.05,
+    num_resamples: int = 1000,
+    generator=None,
+    action_key="action",
+) -> BatchedChangeTestResult:
+    """Steps 2–4 of :func:`change_test` from the two policies' distributions on both batches.
+
+    The policy evaluation (step 1) is the caller's; everything else is shared with
+    :func:`change_test`. The batches may carry leading dimensions (``[..., N, T]``, e.g.
+    one test per seed): every leading element is an independent test.
+
+    Args:
+        kind: ``"gaussian"`` or ``"categorical"`` (:func:`policy_distribution_params`).
+        on_new: ``(params of π_{θ_i}, params of π_{θ_{i−k}})`` on the states of ``batch_new``,
+            e.g. ``((loc, scale), (loc, scale))`` of shape ``[..., N, T, d]``.
+        on_old: the same on the states of ``batch_old``.
+        batch_new: ``[..., N, T]`` batch of iteration i (actions, behaviour log-probs, rewards, dones).
+        batch_old: ``[..., N', T']`` batch of iteration i − k.
+        estimator: a :class:`~torchrl_nsd.estimators.PerDecisionISEstimator`.
+        alpha: level of each test.
+        num_resamples: bootstrap resamples B.
+        generator: a ``torch.Generator``, or one per test (see :func:`bootstrap_mean_test`).
+        action_key: where the actions are stored.
+    """
+    estimates, ess = [], []
+    for td, (p_new, p_old) in ((batch_new, on_new), (batch_old, on_old)):
         if kind == "gaussian":  # Eq. 14–15, per state
             target = optimal_target_gaussian(p_new[0], p_new[1], p_old[0], p_old[1])
         else:  # Eq. 22–24
@@ -144,12 +223,13 @@ def change_test(
     res = bootstrap_mean_test(
         estimates[0], estimates[1], alpha=alpha, num_resamples=num_resamples, generator=generator
     )
-    return ChangeTestResult(
-        reject=bool(res.reject),
-        statistic=float(res.statistic),
-        pvalue=float(res.pvalue),
-        estimate_new=float(estimates[0].mean()),
-        estimate_old=float(estimates[1].mean()),
-        ess_new=float(ess[0]),
-        ess_old=float(ess[1]),
+    reject = res.reject if isinstance(res.reject, torch.Tensor) else torch.tensor(res.reject)
+    return BatchedChangeTestResult(
+        reject=reject,
+        statistic=res.statistic,
+        pvalue=res.pvalue,
+        estimate_new=estimates[0].mean(-1),
+        estimate_old=estimates[1].mean(-1),
+        ess_new=ess[0],
+        ess_old=ess[1],
     )

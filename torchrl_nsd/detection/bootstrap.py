@@ -187,6 +187,10 @@ def _bootstrap_statistics(
     """
     n, m = dev_x.shape[-1], dev_y.shape[-1]
     # Step 3: independent resampling with replacement, one index draw per sample (x first)
+    if isinstance(generator, (list, tuple)):  # per test: x, then y, from that test's generator
+        parts = [_bootstrap_statistics(dev_x[r : r + 1], dev_y[r : r + 1], num_resamples, g)
+                 for r, g in enumerate(generator)]
+        return torch.cat(parts)
     mean_x, var_x = _resample_moments(dev_x, num_resamples, generator)
     mean_y, var_y = _resample_moments(dev_y, num_resamples, generator)
     return _ratio(mean_x.sub_(mean_y), var_x.div_(n).add_(var_y.div_(m)))
@@ -222,7 +226,11 @@ def bootstrap_mean_test(
             (``#{t* >= t_obs}``, the book's version: mean of ``x`` larger) or
             ``"less"`` (``#{t* <= t_obs}``).
         plus_one: if True the p-value is ``(k + 1) / (B + 1)`` instead of ``k / B``.
-        generator: optional ``torch.Generator`` for reproducible resampling.
+        generator: optional ``torch.Generator`` for reproducible resampling, or a sequence
+            of generators, one per test of the batch (in the flattened order of the leading
+            dimensions): test ``r`` then draws from ``generator[r]`` exactly what a call on
+            that test alone with that generator draws, so a test's p-value does not depend
+            on the other tests it is batched with.
 
     Returns:
         A :class:`BootstrapTestResult` with the observed Welch statistic, the p-value,
@@ -240,11 +248,20 @@ def bootstrap_mean_test(
     check_choice("alternative", alternative, _ALTERNATIVES)
     if not isinstance(plus_one, bool):
         raise ValueError(f"plus_one must be a bool, got {plus_one!r}")
-    if generator is not None and not isinstance(generator, torch.Generator):
+    per_test = isinstance(generator, (list, tuple))
+    if per_test:
+        if not all(isinstance(g, torch.Generator) for g in generator):
+            raise ValueError("generator must be a torch.Generator, a sequence of them, or None")
+    elif generator is not None and not isinstance(generator, torch.Generator):
         raise ValueError(f"generator must be a torch.Generator or None, got {generator!r}")
     x, y = _check_pair(x, y)
     batch_shape = x.shape[:-1]
     n, m = x.shape[-1], y.shape[-1]
+    if per_test and len(generator) != batch_shape.numel():
+        raise ValueError(
+            f"generator lists {len(generator)} generators for {batch_shape.numel()} tests "
+            f"(batch shape {tuple(batch_shape)}): give one per test"
+        )
 
     # Step 1: observed Welch statistic.
     mean_x, var_x, const_x = _moments_and_mask(x)
@@ -266,7 +283,8 @@ def bootstrap_mean_test(
     for start in range(0, rows, chunk):
         stop = min(rows, start + chunk)
         t_star = _bootstrap_statistics(
-            dev_x[start:stop], dev_y[start:stop], num_resamples, generator
+            dev_x[start:stop], dev_y[start:stop], num_resamples,
+            list(generator[start:stop]) if per_test else generator,
         )
         t_ref = t_flat[start:stop]
         if alternative == "two-sided":

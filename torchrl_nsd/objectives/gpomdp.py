@@ -24,7 +24,7 @@ from torchrl.objectives.utils import _maybe_get_or_select, _sum_td_features
 from torchrl_nsd._trajectories import _squeeze_trailing, valid_step_mask
 from torchrl_nsd._validation import check_bool, check_choice, check_positive_real
 
-__all__ = ["GPOMDPLoss", "reverse_cumsum"]
+__all__ = ["GPOMDPLoss", "gpomdp_weights", "reverse_cumsum"]
 
 _BASELINES = (None, "average", "leave_one_out")
 _REDUCTIONS = ("mean", "sum", "none")
@@ -51,6 +51,38 @@ def reverse_cumsum(x: torch.Tensor, dim: int = -1) -> torch.Tensor:
         tensor([[6., 5., 3.]])
     """
     return x.flip(dim).cumsum(dim).flip(dim)
+
+
+def gpomdp_weights(
+    reward: torch.Tensor, mask: torch.Tensor, gamma: float | torch.Tensor, baseline: str | None = "average"
+) -> torch.Tensor:
+    """The weight of ``log π(a_{j,t}|s_{j,t})`` in the G(PO)MDP estimator (Eq. 2), ``[..., N, T]``.
+
+    ``w_{j,t} = Σ_{t' ≥ t} (γ^{t'} r_{j,t'} − b_{t'})`` with the average discounted reward
+    baseline ``b_t = (1/N_t) Σ_j γ^t r_{j,t}`` over the ``N_t`` trajectories still running at
+    ``t`` (``"leave_one_out"``: each trajectory's own term left out; ``None``: no baseline).
+    Padding (``mask`` False) contributes nothing. Leading dimensions are independent batches
+    (e.g. seeds); the trajectories are dimension ``-2``.
+
+    Examples:
+        >>> r = torch.tensor([[1.0, 1.0], [0.0, 1.0]])
+        >>> gpomdp_weights(r, torch.ones(2, 2, dtype=torch.bool), gamma=0.5)
+        tensor([[ 0.5000,  0.0000],
+                [-0.5000,  0.0000]])
+    """
+    reward = torch.where(mask, reward, torch.zeros_like(reward))
+    t = torch.arange(reward.shape[-1], device=reward.device, dtype=reward.dtype)
+    x = reward * torch.as_tensor(gamma).to(reward) ** t  # x_{j,t} = gamma^t r_{j,t}
+    if baseline is not None:
+        n_valid = mask.sum(-2, keepdim=True)  # N_t, shape [..., 1, T]
+        b = x.sum(-2, keepdim=True) / n_valid.clamp_min(1)  # average discounted reward baseline
+        centred = torch.where(mask, x - b, torch.zeros_like(x))
+        if baseline == "leave_one_out":
+            # x - (N_t b - x) / (N_t - 1) = N_t / (N_t - 1) (x - b)
+            scale = n_valid / (n_valid - 1).clamp_min(1)
+            centred = centred * torch.where(n_valid > 1, scale, torch.ones_like(scale))
+        x = centred
+    return reverse_cumsum(x)
 
 
 def _sum_event(x: torch.Tensor, batch_dims: int) -> torch.Tensor:
@@ -254,19 +286,6 @@ class GPOMDPLoss(LossModule):
         batch_dims = tensordict.batch_dims
         return _sum_event(log_prob, batch_dims), _sum_event(entropy, batch_dims)
 
-    def _centred_rewards(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """``x_{j,t} - b_t`` at valid steps, 0 at padding."""
-        if self.baseline is None:
-            return x
-        n_valid = mask.sum(0, keepdim=True)  # N_t, shape [1, T]
-        b = x.sum(0, keepdim=True) / n_valid.clamp_min(1)  # average discounted reward baseline
-        centred = torch.where(mask, x - b, torch.zeros_like(x))
-        if self.baseline == "leave_one_out":
-            # x - (N_t b - x) / (N_t - 1) = N_t / (N_t - 1) (x - b)
-            scale = n_valid / (n_valid - 1).clamp_min(1)
-            centred = centred * torch.where(n_valid > 1, scale, torch.ones_like(scale))
-        return centred
-
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Computes the G(PO)MDP surrogate loss and the batch diagnostics.
@@ -292,12 +311,10 @@ class GPOMDPLoss(LossModule):
             )
         reward = _squeeze_trailing(tensordict.get(self.tensor_keys.reward), 2)
         reward = torch.where(mask, reward, torch.zeros_like(reward))
-        n_steps = reward.shape[-1]
-        t = torch.arange(n_steps, device=reward.device, dtype=reward.dtype)
-        discount = self.gamma.to(reward) ** t  # gamma^t from the trajectory start
-        x = reward * discount  # x_{j,t} = gamma^t r_{j,t}
+        t = torch.arange(reward.shape[-1], device=reward.device, dtype=reward.dtype)
+        x = reward * self.gamma.to(reward) ** t  # x_{j,t} = gamma^t r_{j,t} (diagnostics)
         # sum_{t' >= t} (x_{j,t'} - b_t'): the weight of log pi(a_{j,t}|s_{j,t}) in Eq. 2
-        weight = reverse_cumsum(self._centred_rewards(x, mask)).detach()
+        weight = gpomdp_weights(reward, mask, self.gamma, self.baseline).detach()
 
         log_prob, entropy = self._log_prob(tensordict)
         # select rather than multiply: log-probs at padding may be non-finite

@@ -22,7 +22,7 @@ from torchrl.trainers import TrainerHookBase
 
 from .._trajectories import valid_step_mask
 from .._validation import check_key, check_positive_int, check_positive_real, check_probability, check_seed
-from ..detection.batch_test import change_test
+from ..detection.batch_test import ChangeTestResult, change_test
 from ..detection.cusum import WindowedCUSUM, threshold_for_arl0
 from ..estimators import PerDecisionISEstimator
 
@@ -267,19 +267,16 @@ class NonStationarityDetector(TrainerHookBase):
         return TensorDict.from_module(self.policy).data
 
     def __call__(self, batch: TensorDictBase) -> dict:
-        i = self.iteration
-        self._returns.append(self._mean_return(batch))
-        self._maybe_arm(i)
-        role = self.cusum.role(i)
-        record = {"iteration": i, "role": role, "mean_return": self._returns[-1]}
-        alarm = False
+        record = self.begin_iteration(self._mean_return(batch))
+        i, role = record["iteration"], record["role"]
+        result = None
         if role == "store":  # line 6
             self._buffer[i] = (self._snapshot(batch), self._params().clone())
         elif role == "test":  # lines 9–10
             ref = self._buffer.pop(self.cusum.reference_iteration(i), None)
             if ref is None:
                 raise RuntimeError(f"no stored batch for iteration {self.cusum.reference_iteration(i)}")
-            res = change_test(
+            result = change_test(
                 self.policy,
                 batch,
                 self._params(),
@@ -291,20 +288,53 @@ class NonStationarityDetector(TrainerHookBase):
                 generator=self.generator,
                 action_key=self.action_key,
             )
-            if min(res.ess_new, res.ess_old) < 2.0:
+        return self.end_iteration(record, result)
+
+    def begin_iteration(self, mean_return: float) -> dict:
+        """First half of one iteration: record ``mean_return``, arm if due, return the role.
+
+        :meth:`__call__` is ``begin_iteration`` → store or test → :meth:`end_iteration`. An
+        engine that stores batches and computes the change tests itself (e.g. many seeds at
+        once, :class:`~torchrl_nsd.trainers.vectorized.SeedBatchedRunner`) calls the two
+        halves around its own test, so that Algorithm 1's schedule (arming, windows, CUSUM,
+        Adam reset, re-arming) is this class's in every engine.
+
+        Returns:
+            The iteration's record so far: ``iteration``, ``role`` (``"store"``, ``"test"`` or
+            ``None``) and ``mean_return``.
+        """
+        i = self.iteration
+        self._returns.append(float(mean_return))
+        self._maybe_arm(i)
+        return {"iteration": i, "role": self.cusum.role(i), "mean_return": self._returns[-1]}
+
+    def end_iteration(self, record: dict, result: ChangeTestResult | None = None) -> dict:
+        """Second half: feed the test ``result`` (role ``"test"``) to the CUSUM, adapt on an alarm.
+
+        Returns:
+            The trainer-log dict of the iteration (``nsd_m``, ``nsd_alarm``, ``nsd_pvalue``, ...).
+        """
+        i = record["iteration"]
+        if i != self.iteration:
+            raise RuntimeError(f"end_iteration for iteration {i}, but the detector is at {self.iteration}")
+        alarm = False
+        if record["role"] == "test":
+            if result is None:
+                raise ValueError(f"iteration {i} is a test iteration: end_iteration needs its change-test result")
+            if min(result.ess_new, result.ess_old) < 2.0:
                 logger.warning(
                     "NSD-RL iteration %d: degenerate change test (effective sample size %.3g < 2): "
                     "the compared policies are too far apart for importance sampling, so this "
-                    "test carries no information", i, min(res.ess_new, res.ess_old),
+                    "test carries no information", i, min(result.ess_new, result.ess_old),
                 )
-            alarm = self.cusum.update(i, res.reject)  # Eq. 25–26
+            alarm = self.cusum.update(i, result.reject)  # Eq. 25–26
             record.update(
-                pvalue=res.pvalue,
-                statistic=res.statistic,
-                reject=res.reject,
-                ess=min(res.ess_new, res.ess_old),
-                estimate_new=res.estimate_new,
-                estimate_old=res.estimate_old,
+                pvalue=result.pvalue,
+                statistic=result.statistic,
+                reject=result.reject,
+                ess=min(result.ess_new, result.ess_old),
+                estimate_new=result.estimate_new,
+                estimate_old=result.estimate_old,
             )
             if alarm:
                 self._on_alarm(i)
