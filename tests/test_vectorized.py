@@ -1,0 +1,194 @@
+"""SeedBatchedRunner against independent oracles: gymnasium's Pendulum, GPOMDPLoss's gradient,
+the one-test change_test, make_trainer's initial parameters, and per-seed independence."""
+from __future__ import annotations
+
+import copy
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_nsd.detection import change_test
+from torchrl_nsd.objectives import GPOMDPLoss
+from torchrl_nsd.trainers import TrainerConfig, make_trainer
+from torchrl_nsd.trainers.vectorized import SeedBatchedRunner
+
+SMALL = dict(num_envs=6, horizon=12, progress_bar=False, num_resamples=200)
+
+
+def _policy_with(runner, j, params):
+    """A copy of seed j's actor holding the stacked parameters ``params[k][j]``."""
+    policy = copy.deepcopy(runner.policies[j])
+    policy.module[0].module.load_state_dict({k: v[j].detach().clone() for k, v in params.items()})
+    return policy
+
+
+def _seed_td(batch, j):
+    n, t = batch["reward"].shape[-2:]
+    return TensorDict(
+        {
+            "observation": batch["observation"][j],
+            "action": batch["action"][j],
+            "action_log_prob": batch["log_prob"][j],
+            "next": {"reward": batch["reward"][j].unsqueeze(-1), "done": batch["done"][j].unsqueeze(-1)},
+        },
+        batch_size=[n, t],
+    )
+
+
+def test_initial_parameters_are_make_trainers():
+    cfg = TrainerConfig(**SMALL, iterations=1)
+    runner = SeedBatchedRunner(cfg, seeds=[3, 7])
+    for j, seed in enumerate([3, 7]):
+        _, hooks = make_trainer(TrainerConfig(**SMALL, iterations=1, seed=seed))
+        ref = dict(hooks["policy"].named_parameters())
+        got = dict(runner.policies[j].named_parameters())
+        assert ref.keys() == got.keys()
+        for k in ref:
+            assert torch.equal(ref[k], got[k]), k
+
+
+def test_rollout_matches_gymnasium_pendulum():
+    cfg = TrainerConfig(**{**SMALL, "horizon": 30}, iterations=1, drift=False)
+    runner = SeedBatchedRunner(cfg, seeds=[0, 1])
+    batch = runner.collect()
+    env = gym.make("Pendulum-v1").unwrapped
+    env.reset(seed=0)
+    for j in range(2):
+        for i in range(cfg.num_envs):
+            obs0 = batch["observation"][j, i, 0].double().numpy()
+            env.state = np.array([math.atan2(obs0[1], obs0[0]), obs0[2]])
+            for t in range(cfg.horizon):
+                np.testing.assert_allclose(batch["observation"][j, i, t].numpy(), env._get_obs(), atol=1e-4)
+                _, reward, *_ = env.step(batch["action"][j, i, t].double().numpy())
+                assert float(batch["reward"][j, i, t]) == pytest.approx(reward, abs=1e-3, rel=1e-4)
+    assert bool(batch["mask"].all())  # Pendulum never terminates
+
+
+@pytest.mark.parametrize("iteration, nu", [(0, 0.0), (1, 0.5), (3, 1.5), (9, 2.0)])
+def test_drift_is_eq29_on_theta_dot(iteration, nu):
+    # Eq. 29 by hand with e = 0.5, c = 4, i* = 0: ν_i = e·min(i, c)
+    kw = dict(**SMALL, iterations=1, drift_onset=0, drift_slope=0.5, drift_duration=4)
+    drifting = SeedBatchedRunner(TrainerConfig(**kw), seeds=[0])
+    still = SeedBatchedRunner(TrainerConfig(**kw, drift=False), seeds=[0])
+    drifting.iteration = still.iteration = iteration
+    a, b = drifting.collect()["observation"][0, :, 0], still.collect()["observation"][0, :, 0]
+    # the same initial states (the seed's env generator); only θ̇ (index 2) is shifted by ν
+    torch.testing.assert_close(a[:, :2], b[:, :2])
+    torch.testing.assert_close(a[:, 2] - b[:, 2], torch.full((a.shape[0],), nu), atol=1e-6, rtol=0)
+
+
+def test_gradient_equals_gpomdp_loss_per_seed():
+    cfg = TrainerConfig(**SMALL, iterations=1)
+    runner = SeedBatchedRunner(cfg, seeds=[0, 5, 9])
+    batch = runner.collect()
+    runner.backward(batch)
+    for j in range(3):
+        policy = copy.deepcopy(runner.policies[j])
+        loss = GPOMDPLoss(policy, gamma=cfg.gamma)
+        for p in loss.parameters():
+            p.grad = None
+        loss(_seed_td(batch, j))["loss_objective"].backward()
+        ref = dict(loss.named_parameters())
+        for name, p in runner.policies[j].named_parameters():
+            g_ref = next(v.grad for k, v in ref.items() if k.endswith(name.split(".", 1)[-1]) and v.shape == p.shape)
+            torch.testing.assert_close(p.grad, g_ref, rtol=1e-4, atol=1e-6)
+
+
+class _Recording(SeedBatchedRunner):
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.batches = []
+
+    def collect(self):
+        batch = super().collect()
+        self.batches.append({k: (v.detach().clone() if torch.is_tensor(v) else {n: t.detach().clone() for n, t in v.items()})
+                             for k, v in batch.items() if k != "_log_prob_graph"})
+        return batch
+
+
+def test_change_tests_equal_one_test_change_test():
+    cfg = TrainerConfig(**SMALL, iterations=6, activation=0, window=2, drift_onset=2, drift_slope=0.3)
+    seeds = [2, 4]
+    runner = _Recording(cfg, seeds=seeds)
+    runner.run()
+    k = cfg.window
+    for j, seed in enumerate(seeds):
+        det = runner.detectors[j]
+        gen = torch.Generator().manual_seed(seed)
+        tests = [r for r in det.history if r["role"] == "test"]
+        assert tests, "the schedule must contain tests"
+        for rec in tests:
+            i = rec["iteration"]
+            new, old = runner.batches[i], runner.batches[i - k]
+            ref = change_test(
+                runner.policies[j], _seed_td(new, j),
+                TensorDict.from_module(_policy_with(runner, j, new["params"])).data,
+                _seed_td(old, j), TensorDict.from_module(_policy_with(runner, j, old["params"])).data,
+                estimator=det.estimator, alpha=cfg.alpha, num_resamples=cfg.num_resamples, generator=gen,
+            )
+            assert rec["pvalue"] == pytest.approx(ref.pvalue, abs=1e-12)
+            assert rec["statistic"] == pytest.approx(ref.statistic, rel=1e-4, abs=1e-6)
+            assert rec["estimate_new"] == pytest.approx(ref.estimate_new, rel=1e-4, abs=1e-6)
+
+
+def test_a_seed_does_not_depend_on_its_batch_mates():
+    cfg = TrainerConfig(**SMALL, iterations=8, activation=0, window=2, drift_onset=3, drift_slope=1.0)
+    three = SeedBatchedRunner(cfg, seeds=[0, 1, 2]).run()
+    alone = SeedBatchedRunner(cfg, seeds=[1]).run()
+    np.testing.assert_allclose(three[1].returns, alone[0].returns, rtol=1e-5)
+    assert three[1].detections == alone[0].detections
+    assert three[0].returns != three[1].returns
+
+
+def test_an_alarm_resets_only_that_seeds_adam():
+    cfg = TrainerConfig(**SMALL, iterations=12, activation=0, window=2, threshold=1, alpha=0.5, drift_onset=1,
+                        drift_slope=2.0)
+    runner = SeedBatchedRunner(cfg, seeds=[0, 1, 2, 3])
+    results = runner.run()
+    assert any(r.detections for r in results)
+    for r, opt, det in zip(results, runner.optimizers, runner.detectors):
+        step = int(next(iter(opt.state.values()))["step"])
+        last = r.detections[-1] if r.detections else None
+        assert step == (cfg.iterations if last is None else cfg.iterations - last)
+        lr = opt.param_groups[0]["lr"]
+        assert lr == (cfg.regime_lr if det.cusum.active else cfg.lr)
+
+
+def test_outcomes_follow_the_papers_definitions():
+    cfg = TrainerConfig(**SMALL, iterations=4, activation=0, window=2, drift_onset=2)
+    for r in SeedBatchedRunner(cfg, seeds=[0, 1]).run():
+        first = r.detections[0] if r.detections else None
+        assert r.first_detection == first
+        if first is None:
+            assert r.outcome == "false_negative"
+        elif first < 2:
+            assert r.outcome == "false_positive"
+        else:
+            assert r.delay == first - 2
+
+
+@pytest.mark.parametrize("bad", [dict(seeds=[]), dict(seeds=[1, 1]), dict(seeds=[-1])])
+def test_bad_seeds(bad):
+    with pytest.raises(ValueError):
+        SeedBatchedRunner(TrainerConfig(**SMALL), **bad)
+
+
+def test_rejects_checkpoints():
+    with pytest.raises(ValueError, match="checkpoint"):
+        SeedBatchedRunner(TrainerConfig(**SMALL, checkpoint_path="/tmp/x.pt"), seeds=[0])
+
+
+def test_mountain_car_terminations_are_masked():
+    cfg = TrainerConfig(env="mountain_car", num_envs=4, horizon=300, iterations=1, progress_bar=False)
+    runner = SeedBatchedRunner(cfg, seeds=[0])
+    batch = runner.collect()
+    mask, done = batch["mask"], batch["done"]
+    # the mask is True up to and including the first done of each row, False after it
+    first = done.int().argmax(-1)
+    t = torch.arange(cfg.horizon)
+    assert torch.equal(mask, t <= first.unsqueeze(-1))
+    assert bool(done[..., -1].all())

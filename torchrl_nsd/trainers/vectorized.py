@@ -1,0 +1,307 @@
+"""Many seeds of one configuration trained as one batched tensor program.
+
+The paper's evidence is 50 seeds per configuration (Section 6). Run one after another, each
+seed's iteration is a few hundred tiny tensor operations ([100, 32] matrices), dominated by
+per-call overhead. :class:`SeedBatchedRunner` trains ``S`` seeds of one
+:class:`~torchrl_nsd.trainers.TrainerConfig` at once:
+
+* **env**: the ``S × N`` trajectories step together through the env's own pure-tensor
+  ``dynamics`` (:class:`~torchrl_nsd.envs.pendulum.BatchedControlEnv`), with the drift of the
+  config's own :class:`~torchrl_nsd.envs.DriftTransform` (Eq. 28–29) at the iteration clock;
+  the initial states of seed ``s`` come from seed ``s``'s env generator.
+* **policy**: the actor of :func:`~torchrl_nsd.trainers.make_policy` (32-32 tanh MLP,
+  state-independent scale), one parameter set per seed, evaluated with
+  :func:`torch.func.vmap` over the stacked parameters (:func:`torch.func.functional_call`).
+  Seed ``s`` starts from the parameters the one-run :func:`make_trainer` builds for it.
+* **learning**: G(PO)MDP (Eq. 2, :func:`~torchrl_nsd.objectives.gpomdp_weights`, the
+  loss :class:`~torchrl_nsd.objectives.GPOMDPLoss` computes) and one
+  :class:`torch.optim.Adam` per seed, so each seed has its own moments, step count and
+  learning rate, and an alarm resets only that seed's Adam.
+* **detection**: one :class:`~torchrl_nsd.trainers.NonStationarityDetector` per seed runs
+  Algorithm 1's schedule (:meth:`~NonStationarityDetector.begin_iteration` /
+  :meth:`~NonStationarityDetector.end_iteration`: arming, windows, CUSUM, Adam reset,
+  re-arming); the change tests of all seeds testing at an iteration are one call of
+  :func:`~torchrl_nsd.detection.change_test_from_distributions`, with the bootstrap of each
+  seed drawn from that seed's own generator.
+
+Every random stream is per seed (env generator, action noise, bootstrap), so a seed's result
+does not depend on which other seeds share its batch. Results are *statistically* those of
+the one-run Trainer path, not bitwise: the action noise of a batch is drawn in one call per
+seed instead of one per step. Supported: the paper's continuous tasks (``"pendulum"``,
+``"mountain_car"``) with a Gaussian policy.
+
+Examples:
+    >>> from torchrl_nsd.trainers import TrainerConfig
+    >>> cfg = TrainerConfig(iterations=3, num_envs=4, horizon=10, drift_onset=1, activation=0,
+    ...                     window=2, num_resamples=50, progress_bar=False)
+    >>> results = SeedBatchedRunner(cfg, seeds=[0, 1, 2]).run()
+    >>> [len(r.returns) for r in results], [r.config["seed"] for r in results]
+    ([3, 3, 3], [0, 1, 2])
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Sequence
+from types import SimpleNamespace
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torch.func import functional_call, vmap
+from torchrl.modules import MLP, IndependentNormal
+
+from .._trajectories import first_episode_mask
+from .._validation import check_seed
+from ..collectors.batched_rollout import _BatchDrift, _split_env
+from ..detection.batch_test import change_test_from_distributions
+from ..objectives.gpomdp import gpomdp_weights
+from .detector import NonStationarityDetector
+from .factory import TrainerConfig, _BaselineLR, make_env, make_policy
+
+__all__ = ["SeedBatchedRunner"]
+
+
+def _stacked_forward(module: nn.Module, params: dict, x: torch.Tensor, prefix: str = ""):
+    """``module`` applied with stacked parameters ``params[name]`` of shape ``[S, ...]`` to ``x``.
+
+    The same as ``vmap(functional_call(module, ...))``, which it falls back to, with a fast
+    path for the layers of an MLP: ``nn.Linear`` as one ``baddbmm`` over the seeds (about
+    twice as fast as vmap's batching rule on these shapes) and parameter-free modules
+    (activations) applied directly.
+    """
+    if type(module) in (nn.Sequential, MLP):
+        for name, child in module.named_children():
+            x = _stacked_forward(child, params, x, f"{prefix}{name}.")
+        return x
+    if type(module) is nn.Linear:
+        w, b = params[f"{prefix}weight"], params.get(f"{prefix}bias")
+        flat = x.reshape(x.shape[0], -1, x.shape[-1])  # [S, M, in]
+        out = torch.bmm(flat, w.transpose(1, 2)) if b is None else torch.baddbmm(b.unsqueeze(1), flat, w.transpose(1, 2))
+        return out.reshape(*x.shape[:-1], w.shape[1])
+    if next(module.parameters(recurse=True), None) is None and not list(module.buffers()):
+        return module(x)  # activation: elementwise, nothing per seed
+    own = {k[len(prefix):]: v for k, v in params.items() if k.startswith(prefix)}
+    return vmap(lambda p, y: functional_call(module, p, (y,)))(own, x)
+
+
+class SeedBatchedRunner:
+    """Train the seeds ``seeds`` of ``cfg`` (``cfg.seed`` is ignored) as one batched program.
+
+    Args:
+        cfg: the configuration shared by every seed (``"pendulum"`` or ``"mountain_car"``).
+        seeds: distinct seeds (non-negative integers).
+        progress: show a tqdm bar over iterations.
+
+    Raises:
+        ValueError: no seeds, duplicate seeds, a checkpoint path or extra hooks (the
+            batched engine writes results, not trainer checkpoints), or a policy that is not
+            Gaussian.
+    """
+
+    def __init__(self, cfg: TrainerConfig, seeds: Sequence[int], *, progress: bool = False):
+        if not isinstance(cfg, TrainerConfig):
+            raise ValueError(f"cfg must be a TrainerConfig, got {type(cfg).__name__}")
+        seeds = [check_seed("seed", s) for s in seeds]
+        if not seeds or len(set(seeds)) != len(seeds):
+            raise ValueError(f"seeds must be a non-empty list of distinct seeds, got {seeds!r}")
+        if cfg.checkpoint_path is not None or cfg.extra_hooks:
+            raise ValueError("SeedBatchedRunner does not take checkpoint_path or extra_hooks; use make_trainer")
+        self.cfg, self.seeds, self.progress = cfg, seeds, bool(progress)
+        self.configs = [dataclasses.replace(cfg, seed=s, progress_bar=False) for s in seeds]
+        self.envs, self.policies, self.optimizers, self.noise = [], [], [], []
+        for c in self.configs:  # the construction order of make_trainer, seed by seed
+            torch.manual_seed(c.seed)
+            env = make_env(c)
+            policy = make_policy(env, c.hidden, c.init_scale)
+            self.envs.append(env)
+            self.policies.append(policy)
+            self.optimizers.append(torch.optim.Adam(policy.parameters(), lr=c.lr, betas=tuple(c.betas)))
+            g = torch.Generator()
+            g.set_state(torch.get_rng_state())  # the action noise continues the seed's stream
+            self.noise.append(g)
+        self.base, drifts = _split_env(self.envs[0])
+        self.drift = drifts  # every seed's drift follows the same iteration clock
+        actor = self.policies[0]
+        self.net = actor.module[0].module  # nn.Sequential(MLP, AddStateIndependentNormalScale)
+        if actor.module[-1].distribution_class is not IndependentNormal:
+            raise ValueError("SeedBatchedRunner supports Gaussian (IndependentNormal) policies only")
+        self.detectors: list[NonStationarityDetector | None] = []
+        self.lr_schedules: list[_BaselineLR | None] = []
+        for c, policy, opt in zip(self.configs, self.policies, self.optimizers):
+            det, sched = None, None
+            if c.detector:  # the detector of attach_nsd, with this seed's Adam
+                det = NonStationarityDetector(
+                    policy, window=c.window, alpha=c.alpha, threshold=c.threshold,
+                    num_resamples=c.num_resamples, activation=c.activation, regime_lr=c.regime_lr,
+                    adapt_lr=c.lr, rearm_after=c.rearm_after, seed=c.seed, optimizer=opt,
+                )
+            elif c.baseline_regime_lr:
+                sched = _BaselineLR(c.activation, c.regime_lr)
+                sched.trainer = SimpleNamespace(optimizer=opt)
+            self.detectors.append(det)
+            self.lr_schedules.append(sched)
+        self._stored: list[dict] = [{} for _ in seeds]  # per seed: iteration -> stored batch
+        self.returns: list[list[float]] = [[] for _ in seeds]
+        self.iteration = 0
+
+    # ------------------------------------------------------------------ policy
+    def _stacked_params(self, seeds_idx: Sequence[int] | None = None) -> dict:
+        idx = range(len(self.seeds)) if seeds_idx is None else seeds_idx
+        named = [dict(self.policies[j].module[0].module.named_parameters()) for j in idx]
+        return {k: torch.stack([p[k] for p in named]) for k in named[0]}
+
+    def _dist_params(self, params: dict, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(loc, scale)`` of every seed's policy on its observations ``[S, ..., obs_dim]``."""
+        return _stacked_forward(self.net, params, obs)
+
+    # ----------------------------------------------------------------- rollout
+    def _rollout(self, params: dict) -> dict:
+        """One ``[S, N, T]`` batch; ``loc`` keeps its graph to ``params`` for the G(PO)MDP step."""
+        cfg, base = self.cfg, self.base
+        for t in self.drift:
+            t.set_clock(self.iteration)
+        drift = _BatchDrift(self.drift)
+        n, horizon = cfg.num_envs, cfg.horizon
+        state = torch.stack([env.base_env._initial_state(n) for env in self.envs])  # [S, N, d]
+        out = drift.perturb({"observation": base._observation(state), "state": state})
+        obs, state = out["observation"], out["state"]
+        act_dim = self.envs[0].full_action_spec[self.envs[0].action_key].shape[-1]
+        eps = torch.stack([torch.randn((n, horizon, act_dim), generator=g) for g in self.noise])
+        steps = {k: [] for k in ("observation", "action", "loc", "reward", "done")}
+        scale = None
+        for t in range(horizon):
+            loc, scale = self._dist_params(params, obs)
+            action = (loc + eps[:, :, t] * scale).detach()
+            new_state, reward, terminated = base.dynamics(state, action)
+            nxt = drift.perturb({"observation": base._observation(new_state), "state": new_state, "reward": reward})
+            for key, value in (("observation", obs), ("action", action), ("loc", loc),
+                               ("reward", nxt["reward"]), ("done", terminated)):
+                steps[key].append(value)
+            obs, state = nxt["observation"], nxt["state"]
+        batch = {k: torch.stack(v, 2) for k, v in steps.items()}  # [S, N, T, ...]
+        batch["reward"] = batch["reward"].squeeze(-1)
+        done = batch.pop("done").squeeze(-1)
+        done[..., -1] = True  # truncated at the horizon
+        batch["done"] = done
+        batch["mask"] = first_episode_mask(done)  # steps after a termination are padding
+        batch["scale"] = scale.unsqueeze(2).expand_as(batch["loc"])
+        return batch
+
+    # -------------------------------------------------------------- detection
+    def _as_tensordict(self, b: dict, seeds_idx: list[int]) -> TensorDict:
+        est = next(d for d in self.detectors if d is not None).estimator
+        q, (n, horizon) = len(seeds_idx), b["reward"].shape[-2:]
+        idx = torch.as_tensor(seeds_idx)
+        td = TensorDict(batch_size=[q, n, horizon])
+        td.set("action", b["action"][idx])
+        td.set(est.behaviour_log_prob_key, b["log_prob"][idx])
+        td.set(est.reward_key, b["reward"][idx].unsqueeze(-1))
+        td.set(est.done_key, b["done"][idx].unsqueeze(-1))
+        return td
+
+    def _detect(self, batch: dict, params: dict, returns: torch.Tensor) -> None:
+        records, testing = {}, []
+        for j, det in enumerate(self.detectors):
+            if det is None:
+                continue
+            records[j] = det.begin_iteration(float(returns[j]))
+            role = records[j]["role"]
+            if role == "store":  # line 6
+                self._stored[j][self.iteration] = (
+                    {k: batch[k][j : j + 1] for k in ("observation", "action", "log_prob", "reward", "done", "loc", "scale")},
+                    {k: v[j : j + 1].detach().clone() for k, v in params.items()},
+                )
+            elif role == "test":
+                testing.append(j)
+        results = {}
+        if testing:  # lines 9–10 for every testing seed at once
+            refs = [self._stored[j].pop(self.detectors[j].cusum.reference_iteration(self.iteration)) for j in testing]
+            old = {k: torch.cat([r[0][k] for r in refs]) for k in refs[0][0]}
+            old_params = {k: torch.cat([r[1][k] for r in refs]) for k in refs[0][1]}
+            idx = torch.as_tensor(testing)
+            new_params = {k: v[idx].detach() for k, v in params.items()}
+            with torch.no_grad():
+                on_new = ((batch["loc"][idx], batch["scale"][idx]), self._dist_params(old_params, batch["observation"][idx]))
+                on_old = (self._dist_params(new_params, old["observation"]), (old["loc"], old["scale"]))
+            det0 = self.detectors[testing[0]]
+            res = change_test_from_distributions(
+                "gaussian", on_new, on_old, self._as_tensordict(batch, testing),
+                self._as_tensordict(old, list(range(len(testing)))), estimator=det0.estimator,
+                alpha=det0.alpha, num_resamples=det0.num_resamples,
+                generator=[self.detectors[j].generator for j in testing],
+            )
+            results = {j: res[q] for q, j in enumerate(testing)}
+        for j, record in records.items():
+            self.detectors[j].end_iteration(record, results.get(j))
+
+    # --------------------------------------------------------------- training
+    def collect(self) -> dict:
+        """Collect one ``[S, N, T]`` batch with the current parameters (line 4 of Algorithm 1).
+
+        Returns a dict of tensors: ``observation``, ``action``, ``reward``, ``done``, ``mask``
+        (first episode), ``loc``/``scale``/``log_prob`` (detached), the per-seed mean
+        ``returns`` and, for :meth:`backward`, ``params`` and the ``log_prob`` graph.
+        """
+        params = self._stacked_params()
+        batch = self._rollout(params)
+        loc, scale, mask, reward = batch["loc"], batch["scale"], batch["mask"], batch["reward"]
+        log_prob = IndependentNormal(loc, scale).log_prob(batch["action"])  # [S, N, T], with graph
+        batch.update(params=params, log_prob=log_prob.detach(), loc=loc.detach(), scale=scale.detach())
+        batch["_log_prob_graph"] = log_prob
+        batch["returns"] = torch.where(mask, reward, torch.zeros_like(reward)).sum(-1).mean(-1)  # [S]
+        return batch
+
+    def backward(self, batch: dict) -> None:
+        """Every seed's G(PO)MDP gradient (Eq. 2, average discounted reward baseline) in ``.grad``.
+
+        The loss of seed ``s`` is ``GPOMDPLoss``'s: ``-(1/N) Σ_j Σ_t w_{j,t} log π(a_{j,t}|s_{j,t})``;
+        the seeds' losses are summed (they share no parameter).
+        """
+        log_prob, mask = batch["_log_prob_graph"], batch["mask"]
+        weight = gpomdp_weights(batch["reward"], mask, self.cfg.gamma).detach()
+        per_traj = torch.where(mask, -log_prob * weight, torch.zeros_like(log_prob)).sum(-1)
+        for opt in self.optimizers:
+            opt.zero_grad(set_to_none=True)
+        per_traj.mean(-1).sum().backward()
+
+    def step(self) -> None:
+        """One learning iteration of every seed: collect, detect, update (Algorithm 1)."""
+        batch = self.collect()
+        returns = batch["returns"]
+        for j, r in enumerate(returns.tolist()):
+            self.returns[j].append(r)
+        self._detect(batch, batch["params"], returns)  # may reset a seed's Adam, set its lr
+        for sched in self.lr_schedules:
+            if sched is not None:
+                sched(None)
+        self.backward(batch)  # line 21
+        for opt in self.optimizers:
+            opt.step()
+        self.iteration += 1
+
+    def run(self) -> list:
+        """Train ``cfg.iterations`` iterations; one :class:`~torchrl_nsd.experiments.detection.RunResult` per seed."""
+        from tqdm.auto import tqdm
+
+        from ..experiments.detection import RunResult, classify_detection
+
+        if self.cfg.num_threads is not None:
+            torch.set_num_threads(self.cfg.num_threads)
+        start = time.perf_counter()
+        for _ in tqdm(range(self.iteration, self.cfg.iterations), disable=not self.progress,
+                      desc=f"{len(self.seeds)} seeds", unit="it"):
+            self.step()
+        seconds = (time.perf_counter() - start) / len(self.seeds)
+        results = []
+        for j, c in enumerate(self.configs):
+            det = self.detectors[j]
+            detections = list(det.detections) if det is not None else []
+            first = detections[0] if detections else None
+            outcome, delay = classify_detection(first, c.drift_onset, c.iterations, c.drift)
+            results.append(RunResult(
+                config={k: v for k, v in dataclasses.asdict(c).items() if k != "extra_hooks"},
+                returns=list(self.returns[j]), detections=detections, first_detection=first,
+                outcome=outcome, delay=delay, seconds=seconds,
+            ))
+        return results
