@@ -32,7 +32,7 @@ TINY = dict(iterations=6, num_envs=4, horizon=10, drift_onset=3, activation=0, n
 
 
 def tiny_spec(**kw) -> SweepSpec:
-    return SweepSpec(**{"scenarios": [A], "seeds": 2, "overrides": dict(TINY), **kw})
+    return SweepSpec(**{"scenarios": [A], "seeds": 2, "overrides": dict(TINY), "engine": "trainer", **kw})
 
 
 def _strip(result: RunResult) -> dict:
@@ -324,3 +324,44 @@ class TestOutputs:
         text = capsys.readouterr().out
         assert "Mountain Car" in text and "2 computed" in text and "elapsed:" in text and "table4.md" in text
         assert len(list((tmp_path / "runs").glob("*.json"))) == 2
+
+
+class TestBatchedEngine:
+    """The default engine: seeds of one configuration trained together, one file per run."""
+
+    def test_one_file_per_run_resume_and_independence_from_grouping(self, tmp_path):
+        spec = tiny_spec(engine="batched", seeds=3)
+        first = run_sweep(spec, tmp_path / "a", workers=0, progress=False)
+        assert (first.executed, first.skipped, first.errors) == (6, 0, {})
+        assert len(list((tmp_path / "a" / "runs").glob("*.json"))) == 6
+        again = run_sweep(spec, tmp_path / "a", workers=0, progress=False)
+        assert (again.executed, again.skipped) == (0, 6)
+        # one seed per task gives every run the same numbers (per-seed random streams)
+        single = run_sweep(spec, tmp_path / "b", workers=0, progress=False, seeds_per_task=1)
+        assert [_strip(a) for a in single.results] == [_strip(b) for b in first.results]
+        # the same numbers as the runner itself
+        from torchrl_nsd.trainers.vectorized import SeedBatchedRunner
+
+        direct = SeedBatchedRunner(first.runs[0].config, seeds=[0, 1, 2]).run()
+        assert [r.returns for r in direct] == [r.returns for r in first.results[:3]]
+
+    def test_engine_is_part_of_the_key(self):
+        b, t = tiny_spec(engine="batched").runs(), tiny_spec(engine="trainer").runs()
+        assert all(x.key != y.key for x, y in zip(b, t))
+        assert [x.config for x in b] == [y.config for y in t]
+
+    def test_a_failed_task_reports_each_of_its_runs(self, tmp_path, monkeypatch):
+        from torchrl_nsd.trainers import vectorized
+
+        def boom(self):
+            raise RuntimeError("diverged")
+
+        monkeypatch.setattr(vectorized.SeedBatchedRunner, "run", boom)
+        res = run_sweep(tiny_spec(engine="batched", algorithms=["gpomdp"]), tmp_path, workers=0, progress=False)
+        assert res.executed == 0 and len(res.errors) == 2 and not list((tmp_path / "runs").glob("*.json"))
+
+    def test_bad_engine_and_task_size(self):
+        with pytest.raises(ValueError, match="engine"):
+            tiny_spec(engine="gpu")
+        with pytest.raises(ValueError, match="seeds_per_task"):
+            tiny_spec(seeds_per_task=0)

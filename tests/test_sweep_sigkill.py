@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 ARGS = ["reproduce", "--configs", "a", "--seeds", "3", "--workers", "0", "--no-plots", "--no-progress",
+        "--seeds-per-task", "1",
         "--set", "iterations=10", "num_envs=6", "horizon=12", "drift_onset=5", "activation=0", "window=2",
         "num_resamples=30"]
 

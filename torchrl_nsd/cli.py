@@ -59,6 +59,11 @@ def _add_reproduce(sub):
                    help="give the G(PO)MDP baseline NSD-RL's regime learning rate from the activation on")
     p.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE", type=_override,
                    help="override TrainerConfig fields of every run, e.g. --set num_resamples=200 horizon=100")
+    p.add_argument("--engine", choices=["batched", "trainer"], default="batched",
+                   help="batched: the seeds of a configuration trained together (fast, default); "
+                        "trainer: one TorchRL Trainer per run")
+    p.add_argument("--seeds-per-task", type=int, default=25,
+                   help="batched engine: seeds trained together by one worker (default 25)")
     p.add_argument("--no-plots", action="store_true", help="skip Figure 1")
     p.add_argument("--no-progress", action="store_true")
 
@@ -87,7 +92,7 @@ def _reproduce(args) -> int:
     configs = [by_panel.get(c, c) for c in (args.configs or list(PAPER_SCENARIOS))]
     seeds = args.seeds if args.seeds is not None else (2 if args.quick else 50)
     spec = SweepSpec(scenarios=configs, seeds=seeds, quick=args.quick, baseline_regime_lr=args.baseline_regime_lr,
-                     overrides=dict(args.set))
+                     overrides=dict(args.set), engine=args.engine, seeds_per_task=args.seeds_per_task)
     out = args.out or ("runs/reproduce-quick" if args.quick else "runs/reproduce")
     rep = reproduce(spec, out, workers=args.workers, backend=args.backend, address=args.address,
                     progress=not args.no_progress, plots=not args.no_plots)

@@ -38,9 +38,11 @@ __all__ = [
     "SweepRun",
     "SweepSpec",
     "SweepOutcome",
+    "ENGINES",
     "config_fingerprint",
     "config_hash",
     "execute_run",
+    "execute_runs",
     "load_run",
     "run_sweep",
 ]
@@ -49,6 +51,13 @@ logger = logging.getLogger(__name__)
 
 RESULT_FORMAT_VERSION = 1
 """Bump when the meaning or layout of a stored result changes: every hash changes with it."""
+
+ENGINES = ("batched", "trainer")
+"""How runs execute: ``"batched"``, many seeds of one configuration as one batched program
+(:class:`~torchrl_nsd.trainers.vectorized.SeedBatchedRunner`, the fast default), or
+``"trainer"``, one TorchRL :class:`~torchrl.trainers.Trainer` per run
+(:func:`~torchrl_nsd.trainers.make_trainer`). The two draw their random numbers differently
+(the same distributions, not the same values), so the engine is part of a run's hash."""
 
 # TrainerConfig fields that do not change a run's numbers; every other field (including any
 # field added to TrainerConfig later) enters the hash.
@@ -69,8 +78,9 @@ def _normalise(value):
     raise ValueError(f"cannot fingerprint a configuration value of type {type(value).__name__}: {value!r}")
 
 
-def config_fingerprint(cfg: TrainerConfig) -> dict:
-    """Every field of ``cfg`` that affects a run's results, plus the code and format versions.
+def config_fingerprint(cfg: TrainerConfig, engine: str = "trainer") -> dict:
+    """Every field of ``cfg`` that affects a run's results, plus the code and format versions
+    and, for an engine other than ``"trainer"``, the engine (:data:`ENGINES`).
 
     Raises:
         ValueError: ``cfg.extra_hooks`` is not empty (arbitrary hooks cannot be fingerprinted).
@@ -79,34 +89,41 @@ def config_fingerprint(cfg: TrainerConfig) -> dict:
         raise ValueError("a sweep run cannot carry extra_hooks: they would not enter the result hash")
     from .. import __version__
 
+    check_choice("engine", engine, set(ENGINES))
     fields = {f.name: _normalise(getattr(cfg, f.name)) for f in dataclasses.fields(cfg) if f.name not in NON_RESULT_FIELDS}
-    return {"config": fields, "format_version": RESULT_FORMAT_VERSION, "torchrl_nsd": __version__}
+    out = {"config": fields, "format_version": RESULT_FORMAT_VERSION, "torchrl_nsd": __version__}
+    if engine != "trainer":  # the Trainer engine's hashes predate the engines
+        out["engine"] = engine
+    return out
 
 
-def config_hash(cfg: TrainerConfig) -> str:
+def config_hash(cfg: TrainerConfig, engine: str = "trainer") -> str:
     """A stable hash (20 hex digits of SHA-256) of :func:`config_fingerprint`; the run's file name.
 
     Examples:
         >>> a, b = TrainerConfig(seed=0), TrainerConfig(seed=1)
         >>> config_hash(a) == config_hash(TrainerConfig(seed=0)), config_hash(a) == config_hash(b)
         (True, False)
+        >>> config_hash(a) == config_hash(a, engine="batched")
+        False
     """
-    text = json.dumps(config_fingerprint(cfg), sort_keys=True, separators=(",", ":"))
+    text = json.dumps(config_fingerprint(cfg, engine), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
 @dataclass
 class SweepRun:
-    """One run of a sweep: a configuration, an algorithm and a seed."""
+    """One run of a sweep: a configuration, an algorithm, a seed and the engine that runs it."""
 
     scenario: str
     algorithm: str
     seed: int
     config: TrainerConfig
+    engine: str = "trainer"
 
     @property
     def key(self) -> str:
-        return config_hash(self.config)
+        return config_hash(self.config, self.engine)
 
 
 @dataclass
@@ -122,6 +139,10 @@ class SweepSpec:
             activation on); default: the baseline keeps Adam's 0.005 throughout.
         overrides: further :class:`TrainerConfig` fields applied to every run (e.g.
             ``{"num_resamples": 200}``); applied last.
+        engine: ``"batched"`` (default: the seeds of a configuration trained together, see
+            :data:`ENGINES`) or ``"trainer"`` (one TorchRL Trainer per run).
+        seeds_per_task: with the batched engine, seeds trained together by one worker
+            (results are written when the task ends; a seed's numbers do not depend on it).
 
     Examples:
         >>> spec = SweepSpec(scenarios=["pendulum-e0.2-c20-i300"], seeds=2, quick=True)
@@ -135,8 +156,12 @@ class SweepSpec:
     quick: bool = False
     baseline_regime_lr: bool = False
     overrides: dict = field(default_factory=dict)
+    engine: str = "batched"
+    seeds_per_task: int = 25
 
     def __post_init__(self):
+        check_choice("engine", self.engine, set(ENGINES))
+        check_positive_int("seeds_per_task", self.seeds_per_task)
         self.scenarios = tuple(self.scenarios)
         self.algorithms = tuple(self.algorithms)
         if not self.scenarios or not self.algorithms:
@@ -175,7 +200,7 @@ class SweepSpec:
     def runs(self) -> list[SweepRun]:
         """Every run, ordered by scenario, then algorithm, then seed."""
         return [
-            SweepRun(name, alg, seed, self.scenario_config(name, alg, seed))
+            SweepRun(name, alg, seed, self.scenario_config(name, alg, seed), self.engine)
             for name in self.scenarios
             for alg in self.algorithms
             for seed in self.seed_list()
@@ -208,7 +233,8 @@ class SweepOutcome:
 def execute_run(cfg: TrainerConfig) -> dict:
     """Train one run in the current process (one torch thread) and return its result as a dict.
 
-    The function every backend calls: a local worker process, a Ray task, or the caller itself.
+    The function every backend calls for the ``"trainer"`` engine: a local worker process, a
+    Ray task, or the caller itself.
     """
     import torch
 
@@ -217,6 +243,45 @@ def execute_run(cfg: TrainerConfig) -> dict:
     torch.set_num_threads(1)
     cfg = dataclasses.replace(cfg, progress_bar=False, num_threads=1)
     return asdict(run(cfg))
+
+
+def execute_runs(task: tuple[str, list[TrainerConfig]]) -> list[dict]:
+    """Run one task ``(engine, configs)`` in the current process; one result dict per config.
+
+    ``"trainer"``: each config by :func:`execute_run`. ``"batched"``: configs that differ
+    only in their seed, trained together by
+    :class:`~torchrl_nsd.trainers.vectorized.SeedBatchedRunner` (one torch thread).
+    """
+    engine, configs = task
+    check_choice("engine", engine, set(ENGINES))
+    if engine == "trainer":
+        return [execute_run(cfg) for cfg in configs]
+    import torch
+
+    from ..trainers.vectorized import SeedBatchedRunner
+
+    torch.set_num_threads(1)
+    shared = [_seedless(c) for c in configs]
+    if any(f != shared[0] for f in shared):
+        raise ValueError("a batched task must hold configurations that differ only in their seed")
+    cfg = dataclasses.replace(configs[0], progress_bar=False, num_threads=1)
+    return [asdict(r) for r in SeedBatchedRunner(cfg, [c.seed for c in configs]).run()]
+
+
+def _seedless(cfg: TrainerConfig) -> str:
+    fp = config_fingerprint(cfg)
+    fp["config"].pop("seed")
+    return json.dumps(fp, sort_keys=True)
+
+
+def _tasks(runs: list[SweepRun], todo: list[int], seeds_per_task: int) -> list[list[int]]:
+    """Indices of ``todo`` grouped into tasks: singletons, or seeds of one configuration."""
+    groups: dict[tuple, list[int]] = {}
+    for i in todo:
+        run = runs[i]
+        key = (i,) if run.engine == "trainer" else (run.engine, _seedless(run.config))
+        groups.setdefault(key, []).append(i)
+    return [g[s : s + seeds_per_task] for g in groups.values() for s in range(0, len(g), seeds_per_task)]
 
 
 def _record(run: SweepRun, result: dict) -> dict:
@@ -269,6 +334,7 @@ def run_sweep(
     address: str | None = None,
     progress: bool = True,
     ray_init_kwargs: dict | None = None,
+    seeds_per_task: int | None = None,
 ) -> SweepOutcome:
     """Run every unfinished run of ``runs``; each result goes to ``<out_dir>/runs/<hash>.json``.
 
@@ -282,6 +348,8 @@ def run_sweep(
             initialised Ray, else a local Ray instance).
         progress: show a tqdm bar over runs.
         ray_init_kwargs: further arguments of ``ray.init`` (e.g. ``runtime_env``).
+        seeds_per_task: seeds of one configuration trained together by the batched engine
+            (default: the spec's, else 25).
 
     Returns:
         A :class:`SweepOutcome`; failed runs are logged, listed in ``errors`` and not written.
@@ -308,32 +376,37 @@ def run_sweep(
     todo = [i for i, res in enumerate(results) if res is None]
     skipped = len(run_list) - len(todo)
     errors: dict[str, str] = {}
+    if seeds_per_task is None:
+        seeds_per_task = runs.seeds_per_task if isinstance(runs, SweepSpec) else 25
+    check_positive_int("seeds_per_task", seeds_per_task)
     if todo:
-        configs = [run_list[i].config for i in todo]
+        tasks = _tasks(run_list, todo, seeds_per_task)
+        items = [(run_list[t[0]].engine, [run_list[i].config for i in t]) for t in tasks]
         if backend == "ray":
-            stream = _executors.ray_map(execute_run, configs, address=address, init_kwargs=ray_init_kwargs)
+            stream = _executors.ray_map(execute_runs, items, address=address, init_kwargs=ray_init_kwargs)
         else:
-            stream = _executors.local_map(execute_run, configs, workers=workers)
-        for j, result, error in _progress(stream, len(run_list), skipped, progress):
-            run = run_list[todo[j]]
-            if error is not None:
-                errors[run.key] = error
-                logger.error("run %s (%s, %s, seed %d) failed:\n%s", run.key, run.scenario, run.algorithm, run.seed, error)
-                continue
-            text = json.dumps(_record(run, result))
-            _write_atomic(run_dir / f"{run.key}.json", text)
-            results[todo[j]] = RunResult(**json.loads(text)["result"])  # as a resumed sweep reads it
+            stream = _executors.local_map(execute_runs, items, workers=workers)
+        for j, task_results, error in _progress(stream, len(run_list), skipped, progress, [len(t) for t in tasks]):
+            for pos, i in enumerate(tasks[j]):
+                run = run_list[i]
+                if error is not None:
+                    errors[run.key] = error
+                    logger.error("run %s (%s, %s, seed %d) failed:\n%s", run.key, run.scenario, run.algorithm, run.seed, error)
+                    continue
+                text = json.dumps(_record(run, task_results[pos]))
+                _write_atomic(run_dir / f"{run.key}.json", text)
+                results[i] = RunResult(**json.loads(text)["result"])  # as a resumed sweep reads it
     return SweepOutcome(
         runs=run_list, results=results, executed=len(todo) - len(errors), skipped=skipped, errors=errors,
         seconds=time.perf_counter() - start, run_dir=run_dir,
     )
 
 
-def _progress(stream: Iterator, total: int, initial: int, enabled: bool) -> Iterator:
+def _progress(stream: Iterator, total: int, initial: int, enabled: bool, sizes: list[int]) -> Iterator:
     from tqdm.auto import tqdm
 
     with tqdm(total=total, initial=initial, unit="run", disable=not enabled, desc="sweep") as bar:
         for item in stream:
-            bar.update(1)
+            bar.update(sizes[item[0]])
             yield item
 
