@@ -281,7 +281,13 @@ def _tasks(runs: list[SweepRun], todo: list[int], seeds_per_task: int) -> list[l
         run = runs[i]
         key = (i,) if run.engine == "trainer" else (run.engine, _seedless(run.config))
         groups.setdefault(key, []).append(i)
-    return [g[s : s + seeds_per_task] for g in groups.values() for s in range(0, len(g), seeds_per_task)]
+    tasks = [g[s : s + seeds_per_task] for g in groups.values() for s in range(0, len(g), seeds_per_task)]
+
+    def cost(task):  # env steps of the task: longest first keeps every worker busy to the end
+        c = runs[task[0]].config
+        return c.iterations * c.horizon * c.num_envs * len(task)
+
+    return sorted(tasks, key=cost, reverse=True)
 
 
 def _record(run: SweepRun, result: dict) -> dict:
