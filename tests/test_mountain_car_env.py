@@ -13,8 +13,8 @@ from torchrl.envs.utils import check_env_specs
 
 from torchrl_nsd.envs.mountain_car import (
     PAPER_VELOCITY_SCALE,
+    VALLEY_FLOOR,
     MountainCarEnv,
-    paper_drift_to_env,
 )
 
 # (x, x_dot): valley floor, against the left wall moving left, fast near the goal, ...
@@ -54,7 +54,9 @@ class TestMountainCarDynamics:
             terminated = np.array([o[2] for o in out])
             height = np.array([g._height(o[0][0]) for g, o in zip(gyms, out)])
             # gymnasium stores its state in float32 each step: agree to ~1e-5
-            np.testing.assert_allclose(nxt["observation"].double().numpy()[alive], obs[alive], atol=2e-5)
+            np.testing.assert_allclose(nxt["state"].double().numpy()[alive], obs[alive], atol=2e-5)
+            scaled = obs[alive] / np.array([1.0, PAPER_VELOCITY_SCALE])  # observed x_dot in paper m/s
+            np.testing.assert_allclose(nxt["observation"].double().numpy()[alive], scaled, atol=2e-5 / PAPER_VELOCITY_SCALE)
             np.testing.assert_allclose(
                 nxt["reward"].double().numpy()[alive, 0], (height - 1.0)[alive], atol=2e-5
             )
@@ -76,13 +78,6 @@ class TestMountainCarDynamics:
         x = td["next", "observation"][..., :1]
         torch.testing.assert_close(td["next", "reward"], torch.sin(3 * x) * 0.45 + 0.55 - 1.0)
         assert (td["next", "reward"] <= 0).all() and (td["next", "reward"] >= -0.9 - 1e-6).all()
-
-    def test_reset_distribution(self):
-        state = MountainCarEnv(2000, seed=0).reset()["state"]
-        x, v = state.unbind(-1)
-        assert x.min() >= -0.6 and x.max() <= -0.4 and (v == 0).all()
-        assert x.min() < -0.59 and x.max() > -0.41
-
 
 class TestMountainCarEpisodes:
     def test_termination_at_goal(self):
@@ -111,13 +106,13 @@ class TestMountainCarEpisodes:
         collector.shutdown()
         done = batch["next", "done"][..., 0]
         assert batch["next", "terminated"].sum() >= 8  # every car escaped at least once
-        # the step after a done is a fresh episode: step 0, x in [-0.6, -0.4], v = 0
+        # the step after a done is a fresh episode: step 0, the valley floor, |x_dot| <= 1 m/s
         after = torch.zeros_like(done)
         after[:, 1:] = done[:, :-1]
         assert (batch["step_count"][after] == 0).all()
         assert (batch["step_count"][~after & (torch.arange(300) > 0)] > 0).all()
         x, v = batch["state"][after].unbind(-1)
-        assert (x >= -0.6).all() and (x <= -0.4).all() and (v == 0).all()
+        assert torch.allclose(x, torch.tensor(VALLEY_FLOOR)) and (v.abs() <= PAPER_VELOCITY_SCALE).all()
 
     def test_partial_reset_only_touches_masked_envs(self):
         env = MountainCarEnv(4, seed=0)
@@ -129,7 +124,7 @@ class TestMountainCarEpisodes:
         assert torch.equal(out["state"][keep], before["state"][keep])
         assert torch.equal(out["step_count"][keep], before["step_count"][keep])
         assert (out["step_count"][mask[:, 0]] == 0).all()
-        assert (out["state"][mask[:, 0], 1] == 0).all()
+        assert torch.allclose(out["state"][mask[:, 0], 0], torch.tensor(VALLEY_FLOOR))
 
     @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
     def test_check_env_specs(self, dtype):
@@ -163,11 +158,12 @@ class TestPaperDriftScale:
                          tensordict=td, auto_reset=False, break_when_any_done=False)
         assert td["next", "terminated"][0].any() and not td["next", "terminated"][1].any()
 
-    def test_paper_drift_to_env(self):
-        assert paper_drift_to_env(0.09) == pytest.approx(0.09 * PAPER_VELOCITY_SCALE)
-        assert paper_drift_to_env(0.09, velocity_scale=0.07) == pytest.approx(0.0063)
-        assert paper_drift_to_env(0.0) == 0.0
-        with pytest.raises(ValueError):
-            paper_drift_to_env(-0.1)
-        with pytest.raises(ValueError):
-            paper_drift_to_env(0.1, velocity_scale=0.0)
+    def test_reset_and_observation_in_paper_units(self):
+        td = MountainCarEnv(2000, seed=0).reset()
+        x, v = td["state"].unbind(-1)
+        obs = td["observation"]
+        assert torch.equal(x, torch.full_like(x, -math.pi / 6))  # rllab: the valley floor
+        torch.testing.assert_close(obs[:, 1], v / PAPER_VELOCITY_SCALE)
+        # x_dot ~ U(-1, 1) m/s: range and moments of the uniform
+        assert obs[:, 1].abs().max() <= 1.0 and obs[:, 1].abs().max() > 0.99
+        assert abs(float(obs[:, 1].mean())) < 0.05 and float(obs[:, 1].var()) == pytest.approx(1 / 3, rel=0.1)

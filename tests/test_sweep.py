@@ -365,3 +365,13 @@ class TestBatchedEngine:
             tiny_spec(engine="gpu")
         with pytest.raises(ValueError, match="seeds_per_task"):
             tiny_spec(seeds_per_task=0)
+
+
+def test_env_revision_enters_the_hash(monkeypatch):
+    from torchrl_nsd.envs import MountainCarEnv
+
+    cfg = SweepSpec(scenarios=[MC], seeds=1).runs()[0]
+    before = cfg.key
+    assert sweep.config_fingerprint(cfg.config, "batched")["env_revision"] == MountainCarEnv.revision
+    monkeypatch.setattr(MountainCarEnv, "revision", MountainCarEnv.revision + 1)
+    assert cfg.key != before

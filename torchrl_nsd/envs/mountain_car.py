@@ -12,8 +12,8 @@ gymnasium's ``MountainCarContinuous-v0`` (no Box2D dependency, exactly reproduci
               - 0.0025\\cos(3 x_t), \\pm 0.07), \\quad
     x_{t+1} = \\mathrm{clip}(x_t + v_{t+1}, [-1.2, 0.6]),
 
-with ``v_{t+1} = 0`` when the car hits the left wall (``x = -1.2``) moving left; reset
-``x ~ U(-0.6, -0.4)``, ``v = 0``. Choices (documented deviations):
+with ``v_{t+1} = 0`` when the car hits the left wall (``x = -1.2``) moving left.
+Choices (documented deviations from gymnasium, towards rllab):
 
 * **Reward** ``r_t = -1 + h(x_{t+1})`` with gymnasium's ``_height``
   ``h(x) = 0.45 sin(3x) + 0.55``, taken after the step as rllab does. ``h`` lies in
@@ -26,21 +26,27 @@ with ``v_{t+1} = 0`` when the car hits the left wall (``x = -1.2``) moving left;
   extra ``v >= 0`` condition is implied, since the car starts left of the goal).
   rllab's ``|x| >= 2`` exit cannot happen here (``x`` is clipped to ``[-1.2, 0.6]``).
   ``truncated`` after ``max_steps`` steps (paper: 500).
-* **Reset** is gymnasium's (``x ~ U(-0.6, -0.4)``, ``v = 0``); rllab starts at the
-  valley floor with ``x_dot ~ U(-1, 1)`` m/s.
+* **Reset** is rllab's: the valley floor ``x = -pi/6`` (the minimum of ``h``) with a velocity
+  drawn as ``x_dot ~ U(-1, 1)`` m/s in the paper's units (below).
+* **Observation** ``[x, x_dot]`` with ``x_dot`` in the paper's (rllab's) m/s, i.e. the
+  state's velocity divided by :data:`PAPER_VELOCITY_SCALE` (within about ±3.5). In the
+  state's units (at most ±0.07 per step) a 32-32 tanh policy cannot use the velocity: with
+  the raw velocity observed, G(PO)MDP with Table 3's settings never reached the goal in 300
+  iterations (mean return ≈ -350 to -370, 2 seeds), while with paper-unit velocities every
+  trajectory reaches it after ~2 iterations (return ≈ -51; study with
+  ``BatchedRolloutCollector`` + ``GPOMDPLoss``, N = 100, T = 500).
 
-**Drift scale.** The paper's anomaly adds a clamped ramp ``nu`` (Eq. 29, ``e = 0.09``,
+**Velocity units.** The paper's anomaly adds a clamped ramp ``nu`` (Eq. 29, ``e = 0.09``,
 ``c = 15``, so up to ``e c = 1.35``) to ``x_dot`` in rllab's m/s. rllab's track is
 ``y = 1 - cos(pi x / 2)`` (``sine_chain`` of width 4, height 1, gravity 10), so climbing
 from the valley floor to its goal ``x = 0.6`` needs ``sqrt(2 g (1 - cos(0.3 pi)))`` ~ 2.87
 m/s, while here reaching ``x = 0.45`` from the floor needs
-``sqrt(2 (0.0025 / 3)(1 + sin 1.35))`` ~ 0.0574 per step. We scale velocities by this
-ratio of escape speeds, :data:`PAPER_VELOCITY_SCALE` ~ 0.020, so that a drift is the same
-fraction of "the speed that solves the task" in both worlds (``nu`` plateaus at ~0.027,
-about 40% of ``max_speed``). The cruder "rllab velocities are about +-1 (its reset
-range U(-1, 1)) and map to +-0.07" gives 0.07: then ``e c`` maps to 0.0945, larger than
-``max_speed`` itself, which is why we do not use it. :func:`paper_drift_to_env` applies
-the scale.
+``sqrt(2 (0.0025 / 3)(1 + sin 1.35))`` ~ 0.0574 per step. :data:`PAPER_VELOCITY_SCALE`
+~ 0.020 is this ratio of escape speeds: one paper m/s is the same fraction of "the speed
+that solves the task" in both worlds. Observing the velocity in paper units makes the
+paper's drift apply as it is (``e = 0.09`` on the observation; ``nu`` plateaus at 1.35, about
+40% of the largest observable speed). The cruder "rllab velocities are about ±1 and map
+to ±0.07" would make ``e c`` larger than the largest speed itself.
 """
 from __future__ import annotations
 
@@ -56,7 +62,7 @@ __all__ = [
     "MountainCarEnv",
     "PAPER_VELOCITY_SCALE",
     "RLLAB_ESCAPE_SPEED",
-    "paper_drift_to_env",
+    "VALLEY_FLOOR",
 ]
 
 #: Speed (m/s) rllab's cart needs at the valley floor to reach its goal x = 0.6 (g = 10).
@@ -65,29 +71,15 @@ RLLAB_ESCAPE_SPEED = math.sqrt(2 * 10.0 * (1 - math.cos(0.3 * math.pi)))
 GYM_ESCAPE_SPEED = math.sqrt(2 * 0.0025 / 3 * (1 + math.sin(3 * 0.45)))
 #: Paper (rllab m/s) -> env velocity units; ~0.020.
 PAPER_VELOCITY_SCALE = GYM_ESCAPE_SPEED / RLLAB_ESCAPE_SPEED
-
-
-def paper_drift_to_env(e: float, *, velocity_scale: float = PAPER_VELOCITY_SCALE) -> float:
-    """Converts a paper velocity drift (rllab m/s) into :class:`MountainCarEnv` units.
-
-    Args:
-        e: drift magnitude in the paper's units (e.g. the ramp speed ``e = 0.09``).
-        velocity_scale: paper-to-env velocity ratio; defaults to
-            :data:`PAPER_VELOCITY_SCALE` (ratio of escape speeds, module docstring).
-
-    Examples:
-        >>> round(paper_drift_to_env(0.09), 5)
-        0.0018
-    """
-    e = check_positive_real("e", e, allow_zero=True)
-    return e * check_positive_real("velocity_scale", velocity_scale)
+#: Position of the valley floor (the minimum of the height ``0.45 sin(3x) + 0.55``).
+VALLEY_FLOOR = -math.pi / 6
 
 
 class MountainCarEnv(BatchedControlEnv):
     """``N`` continuous mountain cars: gymnasium dynamics, the paper's ``-1 + height`` reward.
 
-    Observation ``[x, x_dot]`` (key ``"observation"``; the dynamics read the copy in
-    ``"state"``), action ``[N, 1]`` force in ``[-1, 1]`` (clipped inside the dynamics),
+    Observation ``[x, x_dot]`` with ``x_dot`` in the paper's m/s (key ``"observation"``; the
+    dynamics read the state ``[x, v]`` in ``"state"``, ``x_dot = v / PAPER_VELOCITY_SCALE``), action ``[N, 1]`` force in ``[-1, 1]`` (clipped inside the dynamics),
     reward ``-1 + h(x_{t+1})``, terminated at ``x >= 0.45``, truncated after
     ``max_steps``. See the module docstring for the equations and the choices made.
 
@@ -109,14 +101,15 @@ class MountainCarEnv(BatchedControlEnv):
         True
     """
 
+    revision = 2  # 2: rllab reset at the valley floor, velocity observed in the paper's units
     min_position = -1.2
     max_position = 0.6
     max_speed = 0.07
     goal_position = 0.45
     power = 0.0015
 
-    obs_low = (min_position, -max_speed)
-    obs_high = (max_position, max_speed)
+    obs_low = (min_position, -max_speed / PAPER_VELOCITY_SCALE)
+    obs_high = (max_position, max_speed / PAPER_VELOCITY_SCALE)
     action_low = -1.0
     action_high = 1.0
     state_dim = 2
@@ -143,11 +136,12 @@ class MountainCarEnv(BatchedControlEnv):
         return PAPER_VELOCITY_SCALE
 
     def _initial_state(self, n: int) -> torch.Tensor:
-        x = self._uniform(-0.6, -0.4, n)
-        return torch.stack((x, torch.zeros_like(x)), dim=-1)
+        # rllab: the valley floor, x_dot ~ U(-1, 1) m/s (paper units)
+        v = self._uniform(-1.0, 1.0, n).mul_(PAPER_VELOCITY_SCALE)
+        return torch.stack((torch.full_like(v, VALLEY_FLOOR), v), dim=-1)
 
     def _observation(self, state: torch.Tensor) -> torch.Tensor:
-        return state.clone()
+        return torch.cat((state[..., :1], state[..., 1:] / PAPER_VELOCITY_SCALE), dim=-1)
 
     def dynamics(
         self, state: torch.Tensor, action: torch.Tensor

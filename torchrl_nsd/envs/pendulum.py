@@ -105,6 +105,9 @@ class BatchedControlEnv(EnvBase):
     action_high: float = 1.0
     state_dim: int = 0
     _supports_set_state = True
+    #: Bumped whenever a change of the task (dynamics, reward, reset, observation) changes
+    #: results; stored results of a sweep are keyed by it (``config_fingerprint``).
+    revision: int = 1
 
     def __init__(
         self,

@@ -78,6 +78,15 @@ def _normalise(value):
     raise ValueError(f"cannot fingerprint a configuration value of type {type(value).__name__}: {value!r}")
 
 
+def _env_classes() -> dict:
+    from ..envs import MountainCarEnv, PendulumEnv
+
+    return {"pendulum": PendulumEnv, "mountain_car": MountainCarEnv}
+
+
+_ENV_CLASSES = _env_classes()
+
+
 def config_fingerprint(cfg: TrainerConfig, engine: str = "trainer") -> dict:
     """Every field of ``cfg`` that affects a run's results, plus the code and format versions
     and, for an engine other than ``"trainer"``, the engine (:data:`ENGINES`).
@@ -92,8 +101,13 @@ def config_fingerprint(cfg: TrainerConfig, engine: str = "trainer") -> dict:
     check_choice("engine", engine, set(ENGINES))
     fields = {f.name: _normalise(getattr(cfg, f.name)) for f in dataclasses.fields(cfg) if f.name not in NON_RESULT_FIELDS}
     out = {"config": fields, "format_version": RESULT_FORMAT_VERSION, "torchrl_nsd": __version__}
-    if engine != "trainer":  # the Trainer engine's hashes predate the engines
+    # entries added after the first stored results are omitted at their original value, so
+    # that the results stored before them keep their hash
+    if engine != "trainer":
         out["engine"] = engine
+    revision = _ENV_CLASSES[cfg.env].revision
+    if revision != 1:
+        out["env_revision"] = revision
     return out
 
 

@@ -28,7 +28,6 @@ from .._validation import (
 )
 from ..collectors import BatchedRolloutCollector
 from ..envs import ClampedRamp, DriftClockHook, DriftTransform, MountainCarEnv, PendulumEnv
-from ..envs.mountain_car import paper_drift_to_env
 from ..envs.schedules import _check_finite_real
 from ..objectives import GPOMDPLoss
 from .detector import NonStationarityDetector
@@ -52,7 +51,7 @@ class TrainerConfig:
         iterations: learning iterations I (one batch each).
         seed: seed of the env, the policy initialisation and the bootstrap.
         drift: inject the clamped ramp of Eq. 28–29.
-        drift_slope: e, the speed of the anomaly (in the paper's units; Mountain Car is rescaled).
+        drift_slope: e, the speed of the anomaly, in the paper's units (both tasks observe velocities in them).
         drift_duration: c, the duration of its transient.
         drift_onset: i*, the first perturbed iteration.
         detector: run NSD-RL (``False``: the vanilla G(PO)MDP baseline).
@@ -174,9 +173,8 @@ def make_env(cfg: TrainerConfig) -> EnvBase:
     """The batched task of ``cfg`` with the drift transform (Eq. 28–29) when enabled."""
     cls = PendulumEnv if cfg.env == "pendulum" else MountainCarEnv
     base = cls(num_envs=cfg.num_envs, max_steps=cfg.horizon, seed=cfg.seed)
-    slope = cfg.drift_slope if cfg.env == "pendulum" else paper_drift_to_env(cfg.drift_slope)
-    if not cfg.drift:
-        slope = 0.0
+    # both tasks observe their velocity in the paper's units: e applies as it is
+    slope = cfg.drift_slope if cfg.drift else 0.0
     schedule = ClampedRamp(onset=cfg.drift_onset, slope=slope, duration=cfg.drift_duration)
     return TransformedEnv(base, DriftTransform(schedule, in_keys=["observation"], index=DRIFT_INDEX[cfg.env]))
 
