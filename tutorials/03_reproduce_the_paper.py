@@ -25,6 +25,10 @@
 # * `SweepSpec` lists the runs (the five configurations of Section 6, the two algorithms, the seeds);
 # * `reproduce` runs them in parallel (one process per core, or Ray with `backend="ray"`), writes
 #   one JSON file per finished run (re-running skips them), then Table 4 and Figure 1.
+# * By default the seeds of one configuration train together as one batched tensor program
+#   (`engine="batched"`, `torchrl_nsd.trainers.vectorized.SeedBatchedRunner`): every seed keeps its
+#   own random streams, Adam and `NonStationarityDetector`, so its numbers do not depend on which
+#   seeds share its batch. `engine="trainer"` runs one TorchRL `Trainer` per run instead.
 #
 # The command line does the same: `torchrl-nsd reproduce --configs a --seeds 3 --out results/a`.
 
