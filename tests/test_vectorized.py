@@ -136,10 +136,13 @@ def test_change_tests_equal_one_test_change_test():
 
 
 def test_a_seed_does_not_depend_on_its_batch_mates():
-    cfg = TrainerConfig(**SMALL, iterations=8, activation=0, window=2, drift_onset=3, drift_slope=1.0)
+    # the paper's N = 100 (a batch of one seed once took another GEMM path: rounding differences
+    # that learning amplifies into different returns after ~10 iterations)
+    cfg = TrainerConfig(num_envs=100, horizon=40, progress_bar=False, num_resamples=200, iterations=14,
+                        activation=0, window=2, drift_onset=4, drift_slope=1.0)
     three = SeedBatchedRunner(cfg, seeds=[0, 1, 2]).run()
     alone = SeedBatchedRunner(cfg, seeds=[1]).run()
-    np.testing.assert_allclose(three[1].returns, alone[0].returns, rtol=1e-5)
+    assert three[1].returns == alone[0].returns  # bitwise
     assert three[1].detections == alone[0].detections
     assert three[0].returns != three[1].returns
 

@@ -171,7 +171,7 @@ class SweepSpec:
     baseline_regime_lr: bool = False
     overrides: dict = field(default_factory=dict)
     engine: str = "batched"
-    seeds_per_task: int = 25
+    seeds_per_task: int = 50
 
     def __post_init__(self):
         check_choice("engine", self.engine, set(ENGINES))
@@ -369,7 +369,7 @@ def run_sweep(
         progress: show a tqdm bar over runs.
         ray_init_kwargs: further arguments of ``ray.init`` (e.g. ``runtime_env``).
         seeds_per_task: seeds of one configuration trained together by the batched engine
-            (default: the spec's, else 25).
+            (default: the spec's, else 50).
 
     Returns:
         A :class:`SweepOutcome`; failed runs are logged, listed in ``errors`` and not written.
@@ -397,7 +397,7 @@ def run_sweep(
     skipped = len(run_list) - len(todo)
     errors: dict[str, str] = {}
     if seeds_per_task is None:
-        seeds_per_task = runs.seeds_per_task if isinstance(runs, SweepSpec) else 25
+        seeds_per_task = runs.seeds_per_task if isinstance(runs, SweepSpec) else 50
     check_positive_int("seeds_per_task", seeds_per_task)
     if todo:
         tasks = _tasks(run_list, todo, seeds_per_task)

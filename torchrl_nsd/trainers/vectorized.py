@@ -24,8 +24,10 @@ per-call overhead. :class:`SeedBatchedRunner` trains ``S`` seeds of one
   :func:`~torchrl_nsd.detection.change_test_from_distributions`, with the bootstrap of each
   seed drawn from that seed's own generator.
 
-Every random stream is per seed (env generator, action noise, bootstrap), so a seed's result
-does not depend on which other seeds share its batch. Results are *statistically* those of
+Every random stream is per seed (env generator, action noise, bootstrap), and every
+operation treats the seeds' slices alike (a batch of one is padded, see
+:func:`_stacked_forward`), so a seed's result does not depend on which other seeds share its
+batch (bitwise, tested at the paper's N = 100). Results are *statistically* those of
 the one-run Trainer path, not bitwise: the action noise of a batch is drawn in one call per
 seed instead of one per step. Supported: the paper's continuous tasks (``"pendulum"``,
 ``"mountain_car"``) with a Gaussian policy.
@@ -47,6 +49,7 @@ from types import SimpleNamespace
 
 import torch
 from tensordict import TensorDict
+from tensordict.nn import AddStateIndependentNormalScale
 from torch import nn
 from torch.func import functional_call, vmap
 from torchrl.modules import MLP, IndependentNormal
@@ -77,8 +80,13 @@ def _stacked_forward(module: nn.Module, params: dict, x: torch.Tensor, prefix: s
     if type(module) is nn.Linear:
         w, b = params[f"{prefix}weight"], params.get(f"{prefix}bias")
         flat = x.reshape(x.shape[0], -1, x.shape[-1])  # [S, M, in]
-        out = torch.bmm(flat, w.transpose(1, 2)) if b is None else torch.baddbmm(b.unsqueeze(1), flat, w.transpose(1, 2))
-        return out.reshape(*x.shape[:-1], w.shape[1])
+        single = flat.shape[0] == 1
+        if single:  # a batch of one takes another GEMM path with other roundings: pad to two
+            flat, w = flat.expand(2, -1, -1), w.expand(2, -1, -1)
+            b = None if b is None else b.expand(2, -1)
+        wt = w.transpose(1, 2)
+        out = torch.bmm(flat, wt) if b is None else torch.baddbmm(b.unsqueeze(1), flat, wt)
+        return out[:1].reshape(*x.shape[:-1], w.shape[1]) if single else out.reshape(*x.shape[:-1], w.shape[1])
     if next(module.parameters(recurse=True), None) is None and not list(module.buffers()):
         return module(x)  # activation: elementwise, nothing per seed
     own = {k[len(prefix):]: v for k, v in params.items() if k.startswith(prefix)}
@@ -124,6 +132,10 @@ class SeedBatchedRunner:
         self.drift = drifts  # every seed's drift follows the same iteration clock
         actor = self.policies[0]
         self.net = actor.module[0].module  # nn.Sequential(MLP, AddStateIndependentNormalScale)
+        self._state_independent_scale = (
+            isinstance(self.net, nn.Sequential) and len(self.net) == 2
+            and type(self.net[1]) is AddStateIndependentNormalScale
+        )
         if actor.module[-1].distribution_class is not IndependentNormal:
             raise ValueError("SeedBatchedRunner supports Gaussian (IndependentNormal) policies only")
         self.detectors: list[NonStationarityDetector | None] = []
@@ -153,7 +165,16 @@ class SeedBatchedRunner:
 
     def _dist_params(self, params: dict, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(loc, scale)`` of every seed's policy on its observations ``[S, ..., obs_dim]``."""
+        if self._state_independent_scale:  # the MLP on the states, the scale once per seed
+            loc = _stacked_forward(self.net[0], params, obs, "0.")
+            return loc, self._scale(params, loc.shape)
         return _stacked_forward(self.net, params, obs)
+
+    def _scale(self, params: dict, shape: torch.Size) -> torch.Tensor:
+        """The state-independent scale of every seed, expanded to ``shape`` (``[S, ..., d]``)."""
+        probe = torch.zeros((shape[0], 1, shape[-1]), dtype=params["1.state_independent_scale"].dtype)
+        scale = _stacked_forward(self.net[1], params, probe, "1.")[1]  # [S, 1, d]
+        return scale.reshape(shape[0], *(1,) * (len(shape) - 2), shape[-1]).expand(shape)
 
     # ----------------------------------------------------------------- rollout
     def _rollout(self, params: dict) -> dict:
@@ -170,9 +191,13 @@ class SeedBatchedRunner:
         eps = torch.stack([torch.randn((n, horizon, act_dim), generator=g) for g in self.noise])
         steps = {k: [] for k in ("observation", "action", "loc", "reward", "done")}
         scale = None
+        scale = self._scale(params, (len(self.seeds), n, act_dim)) if self._state_independent_scale else None
         for t in range(horizon):
-            loc, scale = self._dist_params(params, obs)
-            action = (loc + eps[:, :, t] * scale).detach()
+            if scale is None:
+                loc, step_scale = self._dist_params(params, obs)
+            else:  # the scale is the same in every state: computed once per batch
+                loc, step_scale = _stacked_forward(self.net[0], params, obs, "0."), scale
+            action = (loc + eps[:, :, t] * step_scale).detach()
             new_state, reward, terminated = base.dynamics(state, action)
             nxt = drift.perturb({"observation": base._observation(new_state), "state": new_state, "reward": reward})
             for key, value in (("observation", obs), ("action", action), ("loc", loc),
@@ -185,7 +210,7 @@ class SeedBatchedRunner:
         done[..., -1] = True  # truncated at the horizon
         batch["done"] = done
         batch["mask"] = first_episode_mask(done)  # steps after a termination are padding
-        batch["scale"] = scale.unsqueeze(2).expand_as(batch["loc"])
+        batch["scale"] = step_scale.unsqueeze(2).expand_as(batch["loc"])
         return batch
 
     # -------------------------------------------------------------- detection
