@@ -325,6 +325,16 @@ class TestOutputs:
         assert "Mountain Car" in text and "2 computed" in text and "elapsed:" in text and "table4.md" in text
         assert len(list((tmp_path / "runs").glob("*.json"))) == 2
 
+    def test_cli_engine_flag_selects_the_engine(self, tmp_path, monkeypatch):
+        seen = []
+        real = sweep.execute_runs
+        monkeypatch.setattr(sweep, "execute_runs", lambda task: seen.append(task[0]) or real(task))
+        sets = [f"{k}={v}" for k, v in TINY.items()]
+        for engine in ("trainer", "batched"):
+            assert main(["reproduce", "--configs", "a", "--seeds", "1", "--workers", "0", "--out",
+                         str(tmp_path / engine), "--no-progress", "--no-plots", "--engine", engine, "--set", *sets]) == 0
+        assert seen == ["trainer", "trainer", "batched", "batched"]
+
 
 class TestBatchedEngine:
     """The default engine: seeds of one configuration trained together, one file per run."""
