@@ -195,3 +195,10 @@ def test_mountain_car_terminations_are_masked():
     t = torch.arange(cfg.horizon)
     assert torch.equal(mask, t <= first.unsqueeze(-1))
     assert bool(done[..., -1].all())
+
+
+def test_construction_leaves_the_global_rng_alone():
+    torch.manual_seed(123)
+    before = torch.get_rng_state()
+    SeedBatchedRunner(TrainerConfig(**SMALL), seeds=[0, 1])
+    assert torch.equal(torch.get_rng_state(), before)

@@ -26,6 +26,17 @@ class RunResult:
     def to_json(self) -> str:
         return json.dumps(asdict(self))
 
+    @classmethod
+    def of(cls, cfg: TrainerConfig, returns: list[float], detections: list[int], seconds: float) -> "RunResult":
+        """The result of a finished run of ``cfg``, classified with :func:`classify_detection`."""
+        first = detections[0] if detections else None
+        outcome, delay = classify_detection(first, cfg.drift_onset, cfg.iterations, cfg.drift)
+        return cls(
+            config={k: v for k, v in asdict(cfg).items() if k != "extra_hooks"},
+            returns=list(returns), detections=list(detections), first_detection=first,
+            outcome=outcome, delay=delay, seconds=seconds,
+        )
+
 
 def classify_detection(first_detection: int | None, onset: int, iterations: int, drift: bool = True):
     """Section 6: false positive when î < i*, false negative when none by I − 1, delay = î − i*.
@@ -55,17 +66,7 @@ def run(cfg: TrainerConfig, out_dir: str | Path | None = None) -> RunResult:
     rec = hooks["recorder"]
     det = hooks.get("detector")
     detections = list(det.detections) if det is not None else []
-    first = detections[0] if detections else None
-    outcome, delay = classify_detection(first, cfg.drift_onset, cfg.iterations, cfg.drift)
-    result = RunResult(
-        config={k: v for k, v in asdict(cfg).items() if k != "extra_hooks"},
-        returns=[r["mean_return"] for r in rec.rows],
-        detections=detections,
-        first_detection=first,
-        outcome=outcome,
-        delay=delay,
-        seconds=time.perf_counter() - start,
-    )
+    result = RunResult.of(cfg, [r["mean_return"] for r in rec.rows], detections, time.perf_counter() - start)
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)

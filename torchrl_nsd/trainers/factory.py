@@ -34,7 +34,7 @@ from .detector import NonStationarityDetector
 from .recorder import IterationRecorder
 from .rng import RNGStateHook
 
-__all__ = ["TrainerConfig", "make_env", "make_policy", "make_trainer", "attach_nsd"]
+__all__ = ["TrainerConfig", "make_env", "make_policy", "make_detector", "make_trainer", "attach_nsd"]
 
 # observation component perturbed by the paper's drift: θ̇ for Pendulum, ẋ for Mountain Car
 DRIFT_INDEX = {"pendulum": 2, "mountain_car": 1}
@@ -207,6 +207,26 @@ def make_policy(env: EnvBase, hidden=(32, 32), init_scale: float = 1.0) -> Proba
     )
 
 
+def make_detector(policy, cfg: TrainerConfig, optimizer: torch.optim.Optimizer | None = None) -> NonStationarityDetector:
+    """The :class:`NonStationarityDetector` of ``cfg`` (K, α, k, B, ī, learning rates, seed).
+
+    ``optimizer``: the Adam it resets (default: the trainer's, at ``register``).
+    """
+    return NonStationarityDetector(
+        policy,
+        window=cfg.window,
+        alpha=cfg.alpha,
+        threshold=cfg.threshold,
+        num_resamples=cfg.num_resamples,
+        activation=cfg.activation,
+        regime_lr=cfg.regime_lr,
+        adapt_lr=cfg.lr,
+        rearm_after=cfg.rearm_after,
+        seed=cfg.seed,
+        optimizer=optimizer,
+    )
+
+
 def attach_nsd(trainer: Trainer, policy, env: EnvBase, cfg: TrainerConfig) -> dict:
     """Append the NSD-RL hooks to an existing ``trainer`` (the path a TorchRL user takes).
 
@@ -217,18 +237,7 @@ def attach_nsd(trainer: Trainer, policy, env: EnvBase, cfg: TrainerConfig) -> di
     """
     hooks = {}
     if cfg.detector:
-        det = NonStationarityDetector(
-            policy,
-            window=cfg.window,
-            alpha=cfg.alpha,
-            threshold=cfg.threshold,
-            num_resamples=cfg.num_resamples,
-            activation=cfg.activation,
-            regime_lr=cfg.regime_lr,
-            adapt_lr=cfg.lr,
-            rearm_after=cfg.rearm_after,
-            seed=cfg.seed,
-        )
+        det = make_detector(policy, cfg)
         det.register(trainer)
         hooks["detector"] = det
     elif cfg.baseline_regime_lr:

@@ -60,7 +60,7 @@ from ..collectors.batched_rollout import _BatchDrift, _split_env
 from ..detection.batch_test import change_test_from_distributions
 from ..objectives.gpomdp import gpomdp_weights
 from .detector import NonStationarityDetector
-from .factory import TrainerConfig, _BaselineLR, make_env, make_policy
+from .factory import TrainerConfig, _BaselineLR, make_detector, make_env, make_policy
 
 __all__ = ["SeedBatchedRunner"]
 
@@ -118,16 +118,17 @@ class SeedBatchedRunner:
         self.cfg, self.seeds, self.progress = cfg, seeds, bool(progress)
         self.configs = [dataclasses.replace(cfg, seed=s, progress_bar=False) for s in seeds]
         self.envs, self.policies, self.optimizers, self.noise = [], [], [], []
-        for c in self.configs:  # the construction order of make_trainer, seed by seed
-            torch.manual_seed(c.seed)
-            env = make_env(c)
-            policy = make_policy(env, c.hidden, c.init_scale)
-            self.envs.append(env)
-            self.policies.append(policy)
-            self.optimizers.append(torch.optim.Adam(policy.parameters(), lr=c.lr, betas=tuple(c.betas)))
-            g = torch.Generator()
-            g.set_state(torch.get_rng_state())  # the action noise continues the seed's stream
-            self.noise.append(g)
+        with torch.random.fork_rng(devices=[]):  # the caller's global RNG is left as it was
+            for c in self.configs:  # the construction order of make_trainer, seed by seed
+                torch.manual_seed(c.seed)
+                env = make_env(c)
+                policy = make_policy(env, c.hidden, c.init_scale)
+                self.envs.append(env)
+                self.policies.append(policy)
+                self.optimizers.append(torch.optim.Adam(policy.parameters(), lr=c.lr, betas=tuple(c.betas)))
+                g = torch.Generator()
+                g.set_state(torch.get_rng_state())  # the action noise continues the seed's stream
+                self.noise.append(g)
         self.base, drifts = _split_env(self.envs[0])
         self.drift = drifts  # every seed's drift follows the same iteration clock
         actor = self.policies[0]
@@ -143,11 +144,7 @@ class SeedBatchedRunner:
         for c, policy, opt in zip(self.configs, self.policies, self.optimizers):
             det, sched = None, None
             if c.detector:  # the detector of attach_nsd, with this seed's Adam
-                det = NonStationarityDetector(
-                    policy, window=c.window, alpha=c.alpha, threshold=c.threshold,
-                    num_resamples=c.num_resamples, activation=c.activation, regime_lr=c.regime_lr,
-                    adapt_lr=c.lr, rearm_after=c.rearm_after, seed=c.seed, optimizer=opt,
-                )
+                det = make_detector(policy, c, optimizer=opt)
             elif c.baseline_regime_lr:
                 sched = _BaselineLR(c.activation, c.regime_lr)
                 sched.trainer = SimpleNamespace(optimizer=opt)
@@ -309,7 +306,7 @@ class SeedBatchedRunner:
         """Train ``cfg.iterations`` iterations; one :class:`~torchrl_nsd.experiments.detection.RunResult` per seed."""
         from tqdm.auto import tqdm
 
-        from ..experiments.detection import RunResult, classify_detection
+        from ..experiments.detection import RunResult
 
         if self.cfg.num_threads is not None:
             torch.set_num_threads(self.cfg.num_threads)
@@ -317,16 +314,8 @@ class SeedBatchedRunner:
         for _ in tqdm(range(self.iteration, self.cfg.iterations), disable=not self.progress,
                       desc=f"{len(self.seeds)} seeds", unit="it"):
             self.step()
-        seconds = (time.perf_counter() - start) / len(self.seeds)
-        results = []
-        for j, c in enumerate(self.configs):
-            det = self.detectors[j]
-            detections = list(det.detections) if det is not None else []
-            first = detections[0] if detections else None
-            outcome, delay = classify_detection(first, c.drift_onset, c.iterations, c.drift)
-            results.append(RunResult(
-                config={k: v for k, v in dataclasses.asdict(c).items() if k != "extra_hooks"},
-                returns=list(self.returns[j]), detections=detections, first_detection=first,
-                outcome=outcome, delay=delay, seconds=seconds,
-            ))
-        return results
+        seconds = (time.perf_counter() - start) / len(self.seeds)  # each seed's share
+        return [
+            RunResult.of(c, self.returns[j], det.detections if det is not None else [], seconds)
+            for j, (c, det) in enumerate(zip(self.configs, self.detectors))
+        ]
