@@ -312,3 +312,17 @@ class TestProperties:
         g = float(bootstrap_mean_test(x, y, num_resamples=num, alternative="greater", generator=gen(1)).pvalue)
         s = float(bootstrap_mean_test(y, x, num_resamples=num, alternative="less", generator=gen(2)).pvalue)
         assert abs(g - s) < mc_tol(g, num)
+
+
+def test_one_generator_per_test_draws_what_each_test_alone_draws():
+    x, y = torch.randn(3, 4, 20), torch.randn(3, 4, 15) + 0.3
+    gens = [torch.Generator().manual_seed(s) for s in range(12)]
+    batched = bootstrap_mean_test(x, y, num_resamples=300, generator=gens)
+    for r in range(12):
+        alone = bootstrap_mean_test(x.reshape(12, 20)[r], y.reshape(12, 15)[r], num_resamples=300,
+                                    generator=torch.Generator().manual_seed(r))
+        assert float(batched.pvalue.reshape(-1)[r]) == float(alone.pvalue)
+    with pytest.raises(ValueError, match="one per test"):
+        bootstrap_mean_test(x, y, generator=gens[:3])
+    with pytest.raises(ValueError):
+        bootstrap_mean_test(x, y, generator=[0] * 12)
