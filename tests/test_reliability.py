@@ -326,6 +326,16 @@ class TestStatisticalValidity:
 
 
 # ------------------------------------------------------------------------------ numerics
+
+def _separated_pair(log_scale: float, shift: float):
+    """A policy with scale exp(log_scale), a batch at mean 0, then one at mean ``shift``."""
+    policy = _policy()
+    g = torch.Generator().manual_seed(0)
+    _set(policy, log_scale=log_scale, loc_bias=0.0)
+    old = _params(policy), _batch(policy, g)
+    _set(policy, loc_bias=shift)
+    return policy, g, old, (_params(policy), _batch(policy, g))
+
 class TestNumerics:
     def test_identical_policies_and_batches(self):
         policy = _policy()
@@ -353,12 +363,7 @@ class TestNumerics:
     def test_degenerate_weights_are_finite_and_reported(self, log_scale, shift, caplog):
         """Policies too far apart for IS: the weights underflow to (nearly) one trajectory.
         The test is finite, does not reject, reports ESS ≈ 1, and the detector warns."""
-        policy = _policy()
-        g = torch.Generator().manual_seed(0)
-        _set(policy, log_scale=log_scale, loc_bias=0.0)
-        p_old, b_old = _params(policy), _batch(policy, g)
-        _set(policy, loc_bias=shift)
-        p_new, b_new = _params(policy), _batch(policy, g)
+        policy, g, (p_old, b_old), (p_new, b_new) = _separated_pair(log_scale, shift)
         res = _test(policy, b_new, p_new, b_old, p_old)
         values = (res.statistic, res.pvalue, res.estimate_new, res.estimate_old, res.ess_new, res.ess_old)
         assert all(math.isfinite(v) for v in values)
@@ -381,12 +386,7 @@ class TestNumerics:
         """Means 1e7 to 1e34 scales apart: the target scale may underflow. Either the test is
         finite and uninformative (ESS < 2, no rejection) or it stops with a ValueError that names
         the cause; never NaN, never another exception."""
-        policy = _policy()
-        g = torch.Generator().manual_seed(0)
-        _set(policy, log_scale=log_scale, loc_bias=0.0)
-        p_old, b_old = _params(policy), _batch(policy, g)
-        _set(policy, loc_bias=shift)
-        p_new, b_new = _params(policy), _batch(policy, g)
+        policy, g, (p_old, b_old), (p_new, b_new) = _separated_pair(log_scale, shift)
         b_new["next", "reward"] = torch.randn(b_new["next", "reward"].shape, generator=g)  # -a² overflows
         try:
             res = _test(policy, b_new, p_new, b_old, p_old)
