@@ -112,7 +112,7 @@ class _Recording(SeedBatchedRunner):
 
 def test_change_tests_equal_one_test_change_test():
     cfg = TrainerConfig(**SMALL, iterations=6, activation=0, window=2, drift_onset=2, drift_slope=0.3)
-    seeds = [2, 4]
+    seeds = [2, 4, 5, 7, 8, 9]  # more than one chunk of testing seeds
     runner = _Recording(cfg, seeds=seeds)
     runner.run()
     k = cfg.window

@@ -64,6 +64,8 @@ from .factory import TrainerConfig, _BaselineLR, make_detector, make_env, make_p
 
 __all__ = ["SeedBatchedRunner"]
 
+_TEST_CHUNK = 4  # testing seeds per change-test call (see SeedBatchedRunner._detect)
+
 
 def _stacked_forward(module: nn.Module, params: dict, x: torch.Tensor, prefix: str = ""):
     """``module`` applied with stacked parameters ``params[name]`` of shape ``[S, ...]`` to ``x``.
@@ -237,25 +239,32 @@ class SeedBatchedRunner:
             elif role == "test":
                 testing.append(j)
         results = {}
-        if testing:  # lines 9–10 for every testing seed at once
-            refs = [self._stored[j].pop(self.detectors[j].cusum.reference_iteration(self.iteration)) for j in testing]
-            old = {k: torch.cat([r[0][k] for r in refs]) for k in refs[0][0]}
-            old_params = {k: torch.cat([r[1][k] for r in refs]) for k in refs[0][1]}
-            idx = torch.as_tensor(testing)
-            new_params = {k: v[idx].detach() for k, v in params.items()}
-            with torch.no_grad():
-                on_new = ((batch["loc"][idx], batch["scale"][idx]), self._dist_params(old_params, batch["observation"][idx]))
-                on_old = (self._dist_params(new_params, old["observation"]), (old["loc"], old["scale"]))
-            det0 = self.detectors[testing[0]]
-            res = change_test_from_distributions(
-                "gaussian", on_new, on_old, self._as_tensordict(batch, testing),
-                self._as_tensordict(old, list(range(len(testing)))), estimator=det0.estimator,
-                alpha=det0.alpha, num_resamples=det0.num_resamples,
-                generator=[self.detectors[j].generator for j in testing],
-            )
-            results = {j: res[q] for q, j in enumerate(testing)}
+        # lines 9–10, a few testing seeds per call: the evaluations of 20 000 states per seed
+        # stay in cache (all 50 seeds at once were measured ~1.4x slower per seed)
+        for start in range(0, len(testing), _TEST_CHUNK):
+            chunk = testing[start : start + _TEST_CHUNK]
+            results.update(zip(chunk, self._change_tests(batch, params, chunk)))
         for j, record in records.items():
             self.detectors[j].end_iteration(record, results.get(j))
+
+    def _change_tests(self, batch: dict, params: dict, testing: list[int]) -> list:
+        """Te (Eq. 10) of each seed in ``testing`` between its batch and its stored D_{i−k}."""
+        refs = [self._stored[j].pop(self.detectors[j].cusum.reference_iteration(self.iteration)) for j in testing]
+        old = {k: torch.cat([r[0][k] for r in refs]) for k in refs[0][0]}
+        old_params = {k: torch.cat([r[1][k] for r in refs]) for k in refs[0][1]}
+        idx = torch.as_tensor(testing)
+        new_params = {k: v[idx].detach() for k, v in params.items()}
+        with torch.no_grad():
+            on_new = ((batch["loc"][idx], batch["scale"][idx]), self._dist_params(old_params, batch["observation"][idx]))
+            on_old = (self._dist_params(new_params, old["observation"]), (old["loc"], old["scale"]))
+        det0 = self.detectors[testing[0]]
+        res = change_test_from_distributions(
+            "gaussian", on_new, on_old, self._as_tensordict(batch, testing),
+            self._as_tensordict(old, list(range(len(testing)))), estimator=det0.estimator,
+            alpha=det0.alpha, num_resamples=det0.num_resamples,
+            generator=[self.detectors[j].generator for j in testing],
+        )
+        return [res[q] for q in range(len(testing))]
 
     # --------------------------------------------------------------- training
     def collect(self) -> dict:
