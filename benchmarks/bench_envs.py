@@ -26,8 +26,8 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.modules import ProbabilisticActor, TanhNormal
 
-from torchrl_nsd.envs.mountain_car import MountainCarEnv
-from torchrl_nsd.envs.pendulum import PendulumEnv
+from torchrl_nsd.envs.mountain_car import VectorMountainCarEnv
+from torchrl_nsd.envs.pendulum import VectorPendulumEnv
 
 _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 
@@ -116,8 +116,8 @@ def main() -> None:
     print(f"N={n} T={horizon} repeats={args.repeats} dist={args.dist} threads={torch.get_num_threads()}")
     print(f"{'env':<14}{'policy':<8}{'torchrl [s]':>12}{'bare [s]':>10}{'ratio':>7}{'+ms/step':>10}")
     for name, env_cls, bare in (
-        ("pendulum", PendulumEnv, bare_pendulum),
-        ("mountain_car", MountainCarEnv, bare_mountain_car),
+        ("pendulum", VectorPendulumEnv, bare_pendulum),
+        ("mountain_car", VectorMountainCarEnv, bare_mountain_car),
     ):
         env = env_cls(num_envs=n, max_steps=horizon, seed=0)
         actor = make_actor(env, args.dist)

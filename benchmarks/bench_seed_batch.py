@@ -1,5 +1,5 @@
 """Seconds per learning iteration of the batched seed engine for several batch sizes S, against
-one TorchRL Trainer iteration (``make_trainer`` with ``BatchedRolloutCollector``), in one run.
+one TorchRL Trainer iteration (``make_nsd_trainer`` with ``TensorRolloutCollector``), in one run.
 
 Pendulum at the paper's N = 100, T = 200, detector armed at 0 with window k = ``--window``, one
 torch thread. Storing iterations (rollout + G(PO)MDP step) and testing iterations (plus the
@@ -19,12 +19,12 @@ import time
 import torch
 from bench_training_iteration import trainer_iterations  # noqa: E402  (benchmarks/ is on sys.path)
 
-from torchrl_nsd.trainers import SeedBatchedRunner, TrainerConfig
+from torchrl_nsd import SeedBatchedRunner, NSDConfig
 
 
 def batched_iterations(size: int, window: int) -> dict[str, list[float]]:
     """Per-iteration seconds of ``SeedBatchedRunner`` on ``size`` seeds, split by role."""
-    cfg = TrainerConfig(iterations=2 * window + 2, activation=0, window=window, progress_bar=False)
+    cfg = NSDConfig(iterations=2 * window + 2, activation=0, window=window, progress_bar=False)
     runner = SeedBatchedRunner(cfg, seeds=list(range(size)))
     runner.step()  # warm-up (an extra storing iteration, as the Trainer's dropped first one)
     out: dict[str, list[float]] = {"store": [], "test": []}

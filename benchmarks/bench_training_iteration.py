@@ -4,9 +4,9 @@ Paper setting (Table 3): Pendulum, N = 100 trajectories of H = 200 steps, 32-32 
 G(PO)MDP + Adam, detector armed from iteration 0 (``activation=0``). In one process run,
 interleaved over ``--rounds`` rounds, it times
 
-* ``Trainer + Collector``: :func:`~torchrl_nsd.trainers.make_trainer` with torchrl's
+* ``Trainer + Collector``: :func:`~torchrl_nsd.make_nsd_trainer` with torchrl's
   ``Collector`` (``fast_collector=False``);
-* ``Trainer + BatchedRolloutCollector``: the same trainer with the whole-horizon tensor
+* ``Trainer + TensorRolloutCollector``: the same trainer with the whole-horizon tensor
   rollout (``fast_collector=True``, the default);
 * ``bare loop``: ``bare_gpomdp_iteration`` of ``benchmarks/bench_detection.py`` (batched
   rollout + G(PO)MDP backward + Adam step on plain tensors, no detection).
@@ -29,7 +29,7 @@ import time
 import torch
 from bench_detection import N, T, bare_gpomdp_iteration  # noqa: E402  (benchmarks/ is on sys.path)
 
-from torchrl_nsd.trainers import TrainerConfig, make_trainer
+from torchrl_nsd import NSDConfig, make_nsd_trainer
 
 torch.set_num_threads(1)  # after the import: bench_detection sets its own
 
@@ -50,11 +50,11 @@ class _Stamp:
 def trainer_iterations(fast: bool, iterations: int, window: int) -> dict[str, list[float]]:
     """Per-iteration seconds of a trainer run, split by the detector's role (store/test)."""
     stamp = _Stamp()
-    cfg = TrainerConfig(
+    cfg = NSDConfig(
         num_envs=N, horizon=T, iterations=iterations + 2, activation=0, window=window,
         progress_bar=False, fast_collector=fast, extra_hooks=[stamp],
     )
-    trainer, hooks = make_trainer(cfg)
+    trainer, hooks = make_nsd_trainer(cfg)
     trainer.train()
     roles = [rec["role"] for rec in hooks["detector"].history]
     out: dict[str, list[float]] = {"store": [], "test": []}
@@ -66,7 +66,7 @@ def trainer_iterations(fast: bool, iterations: int, window: int) -> dict[str, li
 
 def rollout_only(fast: bool, reps: int) -> list[float]:
     """Seconds per batch of the trainer's collector alone."""
-    trainer, _ = make_trainer(num_envs=N, horizon=T, iterations=reps + 1, progress_bar=False, fast_collector=fast)
+    trainer, _ = make_nsd_trainer(num_envs=N, horizon=T, iterations=reps + 1, progress_bar=False, fast_collector=fast)
     times, t0 = [], time.perf_counter()
     for _ in trainer.collector:
         t1 = time.perf_counter()
@@ -109,7 +109,7 @@ def main() -> None:
     med = {k: statistics.median(v) for k, v in data.items() if v}
     for name in paths:
         med[f"{name}/window"] = (med[f"{name}/store"] + med[f"{name}/test"]) / 2
-    labels = {"collector": "Trainer + Collector", "fast": "Trainer + BatchedRolloutCollector"}
+    labels = {"collector": "Trainer + Collector", "fast": "Trainer + TensorRolloutCollector"}
     print(f"Pendulum N={N} H={T}, detector k={args.window} armed at 0, torch threads=1, "
           f"{args.rounds} rounds x {args.iterations} iterations; medians in ms")
     print(f"  {'bare torch loop (rollout + G(PO)MDP backward + Adam)':58s} {med['bare'] * 1e3:8.1f}")

@@ -8,7 +8,7 @@ import torch
 @pytest.fixture(autouse=True)
 def _one_thread():
     """Run every test on one intra-op thread: the tensors here are tiny, and two threads on a
-    busy 2-core machine make single ops ~100x slower (see TrainerConfig.num_threads)."""
+    busy 2-core machine make single ops ~100x slower (see NSDConfig.num_threads)."""
     n = torch.get_num_threads()
     torch.set_num_threads(1)
     yield

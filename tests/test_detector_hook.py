@@ -10,19 +10,19 @@ from torchrl.trainers import DefaultOptimizationStepper, Trainer
 from torchrl_nsd import (
     GPOMDPLoss,
     NonStationarityDetector,
-    PendulumEnv,
+    VectorPendulumEnv,
     make_policy,
-    make_trainer,
+    make_nsd_trainer,
     threshold_for_arl0,
 )
-from torchrl_nsd.trainers.detector import reset_adam
+from torchrl_nsd.hooks.detector import reset_adam
 
 N, T = 40, 6
 
 
 def _policy(seed=0):
     torch.manual_seed(seed)
-    return make_policy(PendulumEnv(num_envs=2))
+    return make_policy(VectorPendulumEnv(num_envs=2))
 
 
 def _batch(policy, shift=0.0, seed=0):
@@ -170,7 +170,7 @@ class TestAlgorithm1:
 def _hand_trainer(iterations=3, n=4, horizon=5):
     """A TorchRL Trainer built by hand, as a user would, with the detector appended."""
     torch.manual_seed(0)
-    env = PendulumEnv(num_envs=n, max_steps=horizon, seed=0)
+    env = VectorPendulumEnv(num_envs=n, max_steps=horizon, seed=0)
     policy = make_policy(env)
     frames = n * horizon
     collector = Collector(env, policy, frames_per_batch=frames, total_frames=frames * iterations,
@@ -203,9 +203,9 @@ class TestInTrainer:
     def test_trainer_checkpoint_round_trip(self, tmp_path):
         kw = dict(iterations=5, num_envs=4, horizon=5, progress_bar=False, activation=0, window=2,
                   num_resamples=50, drift_onset=2)
-        trainer, hooks = make_trainer(checkpoint_path=str(tmp_path / "ckpt"), **kw)
+        trainer, hooks = make_nsd_trainer(checkpoint_path=str(tmp_path / "ckpt"), **kw)
         trainer.train()
-        fresh, fresh_hooks = make_trainer(seed=1, **kw)
+        fresh, fresh_hooks = make_nsd_trainer(seed=1, **kw)
         fresh.load_from_file(tmp_path / "ckpt")
         for a, b in zip(hooks["policy"].parameters(), fresh_hooks["policy"].parameters()):
             torch.testing.assert_close(a, b)

@@ -1,4 +1,4 @@
-"""MountainCarEnv against gymnasium's MountainCarContinuous-v0 dynamics, plus the paper's reward."""
+"""VectorMountainCarEnv against gymnasium's MountainCarContinuous-v0 dynamics, plus the paper's reward."""
 from __future__ import annotations
 
 import math
@@ -14,14 +14,14 @@ from torchrl.envs.utils import check_env_specs
 from torchrl_nsd.envs.mountain_car import (
     PAPER_VELOCITY_SCALE,
     VALLEY_FLOOR,
-    MountainCarEnv,
+    VectorMountainCarEnv,
 )
 
 # (x, x_dot): valley floor, against the left wall moving left, fast near the goal, ...
 STARTS = [(-0.5, 0.0), (-1.19, -0.06), (0.3, 0.07), (-0.9, 0.03), (0.0, -0.02), (-0.6, 0.0)]
 
 
-def _set_state(env: MountainCarEnv, states) -> TensorDict:
+def _set_state(env: VectorMountainCarEnv, states) -> TensorDict:
     state = torch.tensor(states, dtype=env.dtype)
     return env.reset(TensorDict({"state": state}, env.batch_size), set_state=True)
 
@@ -35,7 +35,7 @@ def _energy_pumping(td: TensorDict) -> TensorDict:
 class TestMountainCarDynamics:
     @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
     def test_matches_gymnasium(self, dtype):
-        env = MountainCarEnv(len(STARTS), max_steps=300, dtype=dtype, seed=0)
+        env = VectorMountainCarEnv(len(STARTS), max_steps=300, dtype=dtype, seed=0)
         td = _set_state(env, STARTS)
         gyms = []
         for s in STARTS:
@@ -66,14 +66,14 @@ class TestMountainCarDynamics:
         assert alive.sum() >= 3  # most cars ran the whole 300 steps
 
     def test_left_wall_is_inelastic(self):
-        env = MountainCarEnv(1, dtype=torch.float64, seed=0)
+        env = VectorMountainCarEnv(1, dtype=torch.float64, seed=0)
         td = _set_state(env, [(-1.19, -0.07)])
         td.set("action", torch.tensor([[-1.0]], dtype=torch.float64))
         state = env.step(td)["next", "state"]
         torch.testing.assert_close(state, torch.tensor([[-1.2, 0.0]], dtype=torch.float64))
 
     def test_reward_is_minus_one_plus_height_after_the_step(self):
-        env = MountainCarEnv(200, seed=0)
+        env = VectorMountainCarEnv(200, seed=0)
         td = env.rollout(100, _energy_pumping, break_when_any_done=False)
         x = td["next", "observation"][..., :1]
         torch.testing.assert_close(td["next", "reward"], torch.sin(3 * x) * 0.45 + 0.55 - 1.0)
@@ -81,7 +81,7 @@ class TestMountainCarDynamics:
 
 class TestMountainCarEpisodes:
     def test_termination_at_goal(self):
-        env = MountainCarEnv(2, seed=0)
+        env = VectorMountainCarEnv(2, seed=0)
         td = _set_state(env, [(0.44, 0.05), (0.40, 0.02)])
         td.set("action", torch.ones(2, 1))
         nxt = env.step(td)["next"]
@@ -90,14 +90,14 @@ class TestMountainCarEpisodes:
         assert not nxt["truncated"].any()
 
     def test_truncation_after_max_steps(self):
-        env = MountainCarEnv(3, seed=0)  # horizon 500; a zero force never escapes
+        env = VectorMountainCarEnv(3, seed=0)  # horizon 500; a zero force never escapes
         td = env.rollout(500, lambda td: td.set("action", torch.zeros(3, 1)), break_when_any_done=False)
         assert not td["next", "terminated"].any()
         truncated = td["next", "truncated"][..., 0]
         assert truncated[:, -1].all() and not truncated[:, :-1].any()
 
     def test_auto_reset_after_termination_in_collector(self):
-        env = MountainCarEnv(8, max_steps=500, seed=0)
+        env = VectorMountainCarEnv(8, max_steps=500, seed=0)
         collector = Collector(
             env, _energy_pumping, frames_per_batch=8 * 300, total_frames=8 * 300,
             auto_register_policy_transforms=False,
@@ -115,7 +115,7 @@ class TestMountainCarEpisodes:
         assert torch.allclose(x, torch.tensor(VALLEY_FLOOR)) and (v.abs() <= PAPER_VELOCITY_SCALE).all()
 
     def test_partial_reset_only_touches_masked_envs(self):
-        env = MountainCarEnv(4, seed=0)
+        env = VectorMountainCarEnv(4, seed=0)
         td = env.rollout(10, _energy_pumping, break_when_any_done=False)[:, -1]["next"].clone()
         before = td.clone()
         mask = torch.tensor([[False], [True], [True], [False]])
@@ -128,15 +128,15 @@ class TestMountainCarEpisodes:
 
     @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
     def test_check_env_specs(self, dtype):
-        env = MountainCarEnv(4, max_steps=20, dtype=dtype, seed=0)
+        env = VectorMountainCarEnv(4, max_steps=20, dtype=dtype, seed=0)
         check_env_specs(env, seed=0)
         assert env.action_spec.shape == (4, 1)
         assert env.observation_spec["observation"].shape == (4, 2)
 
     def test_seeding(self):
-        a = MountainCarEnv(5, seed=3).reset()["state"]
-        b = MountainCarEnv(5, seed=3).reset()["state"]
-        c = MountainCarEnv(5, seed=4).reset()["state"]
+        a = VectorMountainCarEnv(5, seed=3).reset()["state"]
+        b = VectorMountainCarEnv(5, seed=3).reset()["state"]
+        c = VectorMountainCarEnv(5, seed=4).reset()["state"]
         assert torch.equal(a, b) and not torch.equal(a, c)
 
 
@@ -145,12 +145,12 @@ class TestPaperDriftScale:
         rllab = math.sqrt(2 * 10 * (1 - math.cos(0.3 * math.pi)))  # track y = 1 - cos(pi x / 2)
         gym_speed = math.sqrt(2 * 0.0025 / 3 * (1 + math.sin(1.35)))
         assert PAPER_VELOCITY_SCALE == pytest.approx(gym_speed / rllab)
-        assert MountainCarEnv.velocity_scale() == PAPER_VELOCITY_SCALE
+        assert VectorMountainCarEnv.velocity_scale() == PAPER_VELOCITY_SCALE
         assert 0.015 < PAPER_VELOCITY_SCALE < 0.025
 
     def test_escape_speed_reaches_the_goal_in_this_env(self):
         # from the valley floor, ~GYM_ESCAPE_SPEED (plus 5% for the Euler steps) escapes
-        env = MountainCarEnv(2, dtype=torch.float64, seed=0)
+        env = VectorMountainCarEnv(2, dtype=torch.float64, seed=0)
         floor = -math.pi / 6
         speed = 0.0574
         td = _set_state(env, [(floor, speed * 1.05), (floor, speed * 0.9)])
@@ -159,7 +159,7 @@ class TestPaperDriftScale:
         assert td["next", "terminated"][0].any() and not td["next", "terminated"][1].any()
 
     def test_reset_and_observation_in_paper_units(self):
-        td = MountainCarEnv(2000, seed=0).reset()
+        td = VectorMountainCarEnv(2000, seed=0).reset()
         x, v = td["state"].unbind(-1)
         obs = td["observation"]
         assert torch.equal(x, torch.full_like(x, -math.pi / 6))  # rllab: the valley floor

@@ -1,4 +1,4 @@
-"""PendulumEnv against gymnasium's Pendulum-v1 (the oracle), plus TorchRL env contracts."""
+"""VectorPendulumEnv against gymnasium's Pendulum-v1 (the oracle), plus TorchRL env contracts."""
 from __future__ import annotations
 
 import math
@@ -12,13 +12,13 @@ from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.envs.utils import check_env_specs
 
-from torchrl_nsd.envs.pendulum import PendulumEnv, angle_normalize
+from torchrl_nsd.envs.pendulum import VectorPendulumEnv, angle_normalize
 
 # (theta, theta_dot): rest, upright, near both speed limits, several turns away from 0
 STARTS = [(0.0, 0.0), (math.pi, 0.0), (-2.5, 7.9), (1.0, -8.0), (3.0, 1.0), (12.0, -3.0)]
 
 
-def _set_state(env: PendulumEnv, states) -> TensorDict:
+def _set_state(env: VectorPendulumEnv, states) -> TensorDict:
     state = torch.tensor(states, dtype=env.dtype)
     return env.reset(TensorDict({"state": state}, env.batch_size), set_state=True)
 
@@ -35,7 +35,7 @@ def _gym_pendulums(states):
 
 def _compare_with_gym(dtype: torch.dtype, steps: int, seed: int = 0):
     """Max |obs - gym obs|, |reward - gym reward|, |state - gym state| over ``steps``."""
-    env = PendulumEnv(len(STARTS), max_steps=steps, dtype=dtype, seed=0)
+    env = VectorPendulumEnv(len(STARTS), max_steps=steps, dtype=dtype, seed=0)
     td = _set_state(env, STARTS)
     gyms = _gym_pendulums(STARTS)
     rng = np.random.default_rng(seed)
@@ -75,7 +75,7 @@ class TestPendulumDynamics:
         assert obs_err < 1e-4 and reward_err < 1e-4
 
     def test_reward_uses_pre_step_state_and_clipped_action(self):
-        env = PendulumEnv(2, dtype=torch.float64, seed=0)
+        env = VectorPendulumEnv(2, dtype=torch.float64, seed=0)
         td = _set_state(env, [(4.0, 3.0), (-1.0, -2.0)])
         td.set("action", torch.tensor([[5.0], [-0.5]], dtype=torch.float64))
         reward = env.step(td)["next", "reward"][:, 0]
@@ -86,14 +86,14 @@ class TestPendulumDynamics:
         torch.testing.assert_close(reward, expected)
 
     def test_observation_is_cos_sin_thdot(self):
-        env = PendulumEnv(3, seed=0)
+        env = VectorPendulumEnv(3, seed=0)
         td = env.reset()
         th, thdot = td["state"].unbind(-1)
         expected = torch.stack((th.cos(), th.sin(), thdot), -1)
         torch.testing.assert_close(td["observation"], expected)
 
     def test_reset_distribution(self):
-        td = PendulumEnv(4000, seed=0).reset()
+        td = VectorPendulumEnv(4000, seed=0).reset()
         th, thdot = td["state"].unbind(-1)
         assert th.abs().max() <= math.pi and thdot.abs().max() <= 1.0
         assert th.min() < -3.0 and th.max() > 3.0 and thdot.min() < -0.99 and thdot.max() > 0.99
@@ -103,7 +103,7 @@ class TestPendulumDynamics:
 class TestPendulumEnvContract:
     @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
     def test_check_env_specs(self, dtype):
-        env = PendulumEnv(5, max_steps=7, dtype=dtype, seed=0)
+        env = VectorPendulumEnv(5, max_steps=7, dtype=dtype, seed=0)
         check_env_specs(env, seed=0)
         assert env.action_spec.shape == (5, 1) and env.action_spec.dtype is dtype
         assert env.observation_spec["observation"].shape == (5, 3)
@@ -113,7 +113,7 @@ class TestPendulumEnvContract:
             assert env.full_done_spec[key].dtype is torch.bool
 
     def test_truncation_at_horizon_and_auto_reset(self):
-        env = PendulumEnv(3, seed=0)  # horizon 200
+        env = VectorPendulumEnv(3, seed=0)  # horizon 200
         td = env.rollout(450, break_when_any_done=False)
         truncated = td["next", "truncated"][..., 0]
         assert truncated[:, [199, 399]].all()
@@ -126,7 +126,7 @@ class TestPendulumEnvContract:
         assert not torch.equal(td["state"][:, 200], td["next", "state"][:, 199])
 
     def test_partial_reset_only_touches_masked_envs(self):
-        env = PendulumEnv(4, max_steps=50, seed=0)
+        env = VectorPendulumEnv(4, max_steps=50, seed=0)
         td = env.rollout(5, break_when_any_done=False)[:, -1]["next"].clone()
         mask = torch.tensor([[True], [False], [True], [False]])
         before = td.clone()
@@ -139,7 +139,7 @@ class TestPendulumEnvContract:
         assert not out["done"].any()
 
     def test_collector_resets_after_truncation(self):
-        env = PendulumEnv(4, max_steps=30, seed=0)
+        env = VectorPendulumEnv(4, max_steps=30, seed=0)
         collector = Collector(
             env,
             lambda td: td.set("action", torch.zeros(4, 1)),
@@ -153,7 +153,7 @@ class TestPendulumEnvContract:
         assert batch["next", "truncated"].sum() == 4 * 2
 
     def test_set_state_reset(self):
-        env = PendulumEnv(2, dtype=torch.float64, seed=0)
+        env = VectorPendulumEnv(2, dtype=torch.float64, seed=0)
         td = _set_state(env, [(0.5, -0.25), (2.0, 1.0)])
         torch.testing.assert_close(
             td["state"], torch.tensor([(0.5, -0.25), (2.0, 1.0)], dtype=torch.float64)
@@ -166,7 +166,7 @@ class TestPendulumSeeding:
         actions = torch.rand(6, 4, 1) * 4 - 2
 
         def run(seed):
-            env = PendulumEnv(4, max_steps=3, seed=seed)
+            env = VectorPendulumEnv(4, max_steps=3, seed=seed)
             td, out = env.reset(), []
             for a in actions:
                 td.set("action", a)
@@ -179,7 +179,7 @@ class TestPendulumSeeding:
         assert not torch.equal(run(7), run(8))
 
     def test_set_seed_reproduces_and_generator_is_owned(self):
-        env = PendulumEnv(5, seed=1)
+        env = VectorPendulumEnv(5, seed=1)
         first = env.reset()["state"]
         env.set_seed(1)
         torch.manual_seed(123)  # the global RNG must not matter
@@ -187,9 +187,9 @@ class TestPendulumSeeding:
 
     def test_seed_none_follows_global_rng(self):
         torch.manual_seed(5)
-        a = PendulumEnv(3).reset()["state"]
+        a = VectorPendulumEnv(3).reset()["state"]
         torch.manual_seed(5)
-        b = PendulumEnv(3).reset()["state"]
+        b = VectorPendulumEnv(3).reset()["state"]
         torch.testing.assert_close(a, b, rtol=0, atol=0)
 
 
@@ -200,9 +200,9 @@ class TestPendulumValidation:
     )
     def test_bad_arguments(self, kwargs):
         with pytest.raises(ValueError):
-            PendulumEnv(**kwargs)
+            VectorPendulumEnv(**kwargs)
 
     def test_no_future_warning_in_rollout(self):
         with warnings.catch_warnings():
             warnings.simplefilter("error", FutureWarning)
-            PendulumEnv(2, max_steps=3, seed=0).rollout(7, break_when_any_done=False)
+            VectorPendulumEnv(2, max_steps=3, seed=0).rollout(7, break_when_any_done=False)

@@ -35,27 +35,27 @@ from torchrl_nsd import (
     Constant,
     DriftTransform,
     GPOMDPLoss,
-    MountainCarEnv,
+    VectorMountainCarEnv,
     NonStationarityDetector,
-    PendulumEnv,
+    VectorPendulumEnv,
     PerDecisionISEstimator,
     RandomWalk,
     Sinusoid,
     Step,
     SumSchedule,
-    TrainerConfig,
+    NSDConfig,
     WindowedCUSUM,
     arl0,
     bootstrap_mean_test,
     change_test,
     expected_delay,
     make_policy,
-    make_trainer,
+    make_nsd_trainer,
     threshold_for_arl0,
 )
 from torchrl_nsd._trajectories import valid_step_mask
-from torchrl_nsd.trainers import factory
-from torchrl_nsd.trainers.rng import RNGStateHook, find_generators
+from torchrl_nsd.engines import trainer as factory
+from torchrl_nsd.hooks.rng import RNGStateHook, find_generators
 
 N, T = 20, 5  # synthetic batches: N trajectories of T steps
 
@@ -63,7 +63,7 @@ N, T = 20, 5  # synthetic batches: N trajectories of T steps
 # --------------------------------------------------------------------------- helpers
 def _policy(seed=0):
     torch.manual_seed(seed)
-    return make_policy(PendulumEnv(num_envs=2))
+    return make_policy(VectorPendulumEnv(num_envs=2))
 
 
 def _params(policy):
@@ -124,7 +124,7 @@ RESUME = dict(iterations=12, num_envs=8, horizon=20, progress_bar=False, activat
 
 def _reward_drift_env(cfg):
     """make_env with a reward drift: a change that a random policy's returns show at once."""
-    base = PendulumEnv(num_envs=cfg.num_envs, max_steps=cfg.horizon, seed=cfg.seed)
+    base = VectorPendulumEnv(num_envs=cfg.num_envs, max_steps=cfg.horizon, seed=cfg.seed)
     return TransformedEnv(base, DriftTransform(Step(onset=cfg.drift_onset, magnitude=-10.0), in_keys=[("next", "reward")]))
 
 
@@ -163,7 +163,7 @@ _REFERENCE: dict = {}
 
 def _uninterrupted(fast):
     if fast not in _REFERENCE:
-        trainer, hooks = make_trainer(fast_collector=fast, **RESUME)
+        trainer, hooks = make_nsd_trainer(fast_collector=fast, **RESUME)
         trainer.train()
         _REFERENCE[fast] = _outcome(trainer, hooks)
     return _REFERENCE[fast]
@@ -171,12 +171,12 @@ def _uninterrupted(fast):
 
 def _interrupted(tmp_path, fast, stop_after):
     path = str(tmp_path / "ckpt")
-    trainer, hooks = make_trainer(fast_collector=fast, checkpoint_path=path, extra_hooks=[_StopAfter(stop_after)], **RESUME)
+    trainer, hooks = make_nsd_trainer(fast_collector=fast, checkpoint_path=path, extra_hooks=[_StopAfter(stop_after)], **RESUME)
     trainer.train()
     assert hooks["detector"].iteration == stop_after  # really stopped in the middle
     del trainer, hooks
     # a fresh process-like start: new objects, the full budget, the same seed
-    trainer, hooks = make_trainer(fast_collector=fast, checkpoint_path=path, **RESUME)
+    trainer, hooks = make_nsd_trainer(fast_collector=fast, checkpoint_path=path, **RESUME)
     trainer.load_from_file(path)
     assert hooks["detector"].iteration == stop_after
     trainer.train()
@@ -224,16 +224,16 @@ class TestCheckpointResume:
 
 class TestRNGStateHook:
     def test_finds_env_generators(self):
-        env = TransformedEnv(PendulumEnv(num_envs=2, seed=0), DriftTransform(Step(1, 1.0), index=2))
+        env = TransformedEnv(VectorPendulumEnv(num_envs=2, seed=0), DriftTransform(Step(1, 1.0), index=2))
         assert set(find_generators(env)) == {"base_env.rng"}
         assert find_generators(env)["base_env.rng"] is env.base_env.rng
-        serial = SerialEnv(2, lambda: PendulumEnv(num_envs=1, seed=0))
+        serial = SerialEnv(2, lambda: VectorPendulumEnv(num_envs=1, seed=0))
         serial.start()
         assert set(find_generators(serial)) == {"_envs.0.rng", "_envs.1.rng"}
         serial.close()
 
     def test_round_trip_restores_every_stream(self):
-        env = PendulumEnv(num_envs=3, seed=0)
+        env = VectorPendulumEnv(num_envs=3, seed=0)
         extra = torch.Generator().manual_seed(5)
         hook = RNGStateHook(env, generators={"extra": extra})
         sd = hook.state_dict()
@@ -244,22 +244,22 @@ class TestRNGStateHook:
             assert torch.equal(a, b)
 
     def test_follows_a_reseeded_env(self):
-        env = PendulumEnv(num_envs=2, seed=0)
+        env = VectorPendulumEnv(num_envs=2, seed=0)
         hook = RNGStateHook(env)
-        env.set_seed(3)  # PendulumEnv replaces its generator object
+        env.set_seed(3)  # VectorPendulumEnv replaces its generator object
         assert hook.generators["rng"] is env.rng
 
     def test_mismatch_is_a_clear_error(self):
-        sd = RNGStateHook(PendulumEnv(num_envs=2, seed=0)).state_dict()
+        sd = RNGStateHook(VectorPendulumEnv(num_envs=2, seed=0)).state_dict()
         with pytest.raises(ValueError, match="generators"):
             RNGStateHook(None).load_state_dict(sd)
         with pytest.raises(ValueError, match="generators"):
             RNGStateHook(generators={"g": 3})
         with pytest.raises(ValueError, match="already used"):
-            RNGStateHook(PendulumEnv(num_envs=2), generators={"rng": torch.Generator()})
+            RNGStateHook(VectorPendulumEnv(num_envs=2), generators={"rng": torch.Generator()})
 
     def test_make_trainer_registers_it(self):
-        trainer, hooks = make_trainer(iterations=1, num_envs=2, horizon=2, progress_bar=False)
+        trainer, hooks = make_nsd_trainer(iterations=1, num_envs=2, horizon=2, progress_bar=False)
         assert trainer._modules["rng_state"] is hooks["rng_state"]
 
 
@@ -374,7 +374,7 @@ class TestNumerics:
         det(_batch(policy, g))
         det(_batch(policy, g))
         _set(policy, loc_bias=shift)
-        with caplog.at_level(logging.WARNING, logger="torchrl_nsd.trainers.detector"):
+        with caplog.at_level(logging.WARNING, logger="torchrl_nsd.hooks.detector"):
             det(_batch(policy, g))
         assert "degenerate change test" in caplog.text
         rec = det.history[-1]
@@ -501,7 +501,7 @@ def _run_schedule(s):
 
 
 def _run_drift(t):
-    env = TransformedEnv(PendulumEnv(num_envs=2, max_steps=3, seed=0), t)
+    env = TransformedEnv(VectorPendulumEnv(num_envs=2, max_steps=3, seed=0), t)
     env.rollout(2, break_when_any_done=False)
 
 
@@ -536,7 +536,7 @@ def _run_cusum(c):
 
 
 def _run_config(cfg):
-    trainer, hooks = make_trainer(cfg)
+    trainer, hooks = make_nsd_trainer(cfg)
     try:
         if cfg.iterations * cfg.frames_per_batch <= 400:
             trainer.train()
@@ -556,8 +556,8 @@ CASES = {
     "DriftTransform": (DriftTransform,
                        dict(schedule=Step(1, 1.0), in_keys="observation", index=2, clock="iteration",
                             drift_key="drift", scale=1.0), _run_drift),
-    "PendulumEnv": (PendulumEnv, dict(num_envs=2, max_steps=3, device="cpu", dtype=torch.float32, seed=0), _run_env),
-    "MountainCarEnv": (MountainCarEnv, dict(num_envs=2, max_steps=3, device="cpu", dtype=torch.float32, seed=0),
+    "VectorPendulumEnv": (VectorPendulumEnv, dict(num_envs=2, max_steps=3, device="cpu", dtype=torch.float32, seed=0), _run_env),
+    "VectorMountainCarEnv": (VectorMountainCarEnv, dict(num_envs=2, max_steps=3, device="cpu", dtype=torch.float32, seed=0),
                        _run_env),
     "PerDecisionISEstimator": (PerDecisionISEstimator,
                                dict(target_log_prob_key="target_log_prob", behaviour_log_prob_key="action_log_prob",
@@ -580,18 +580,18 @@ CASES = {
     "arl0": (arl0, dict(threshold=2, alpha=0.1), lambda r: None),
     "threshold_for_arl0": (threshold_for_arl0, dict(target=100.0, alpha=0.1), lambda r: None),
     "expected_delay": (expected_delay, dict(threshold=2, power=0.5), lambda r: None),
-    "TrainerConfig": (TrainerConfig,
+    "NSDConfig": (NSDConfig,
                       dict(iterations=2, num_envs=2, horizon=3, num_resamples=5, window=2, drift_onset=1,
                            activation=0, progress_bar=False, seed=0), _run_config),
 }
-# every field of TrainerConfig is fuzzed, not only the ones set above
-_CONFIG_FIELDS = sorted(set(TrainerConfig.__dataclass_fields__) | set(CASES["TrainerConfig"][1]))
-_SLOW_CASES = {"TrainerConfig", "NonStationarityDetector"}
+# every field of NSDConfig is fuzzed, not only the ones set above
+_CONFIG_FIELDS = sorted(set(NSDConfig.__dataclass_fields__) | set(CASES["NSDConfig"][1]))
+_SLOW_CASES = {"NSDConfig", "NonStationarityDetector"}
 
 
 def _try(name, data):
     ctor, valid, exercise = CASES[name]
-    names = _CONFIG_FIELDS if name == "TrainerConfig" else sorted(valid)
+    names = _CONFIG_FIELDS if name == "NSDConfig" else sorted(valid)
     bad = data.draw(st.lists(st.sampled_from(names), min_size=1, max_size=2, unique=True), label="arguments")
     kwargs = dict(valid)
     for arg in bad:

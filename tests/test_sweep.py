@@ -12,7 +12,7 @@ import pytest
 from torchrl_nsd.cli import main
 from torchrl_nsd.experiments import _executors, sweep
 from torchrl_nsd.experiments.aggregate import figure1_panels, format_table4, table4_rows, write_summary_csv
-from torchrl_nsd.experiments.detection import RunResult, classify_detection
+from torchrl_nsd.experiments.single_run import RunResult, classify_detection
 from torchrl_nsd.experiments.reproduce import reproduce
 from torchrl_nsd.experiments.stats import mean_confidence_band, student_t_cdf, student_t_ppf
 from torchrl_nsd.experiments.sweep import (
@@ -23,7 +23,7 @@ from torchrl_nsd.experiments.sweep import (
     load_run,
     run_sweep,
 )
-from torchrl_nsd.trainers.factory import TrainerConfig
+from torchrl_nsd.engines.trainer import NSDConfig
 
 A = "pendulum-e0.2-c20-i300"
 MC = "mountain_car-e0.09-c15-i100"
@@ -93,28 +93,28 @@ def _changed(name, value):
 
 class TestConfigHash:
     def test_stable(self):
-        assert config_hash(TrainerConfig(seed=3)) == config_hash(TrainerConfig(seed=3))
-        assert config_hash(TrainerConfig(drift_duration=20)) == config_hash(TrainerConfig(drift_duration=20.0))
-        assert config_hash(TrainerConfig(betas=[0.9, 0.999])) == config_hash(TrainerConfig())
-        assert len(config_hash(TrainerConfig())) == 20
+        assert config_hash(NSDConfig(seed=3)) == config_hash(NSDConfig(seed=3))
+        assert config_hash(NSDConfig(drift_duration=20)) == config_hash(NSDConfig(drift_duration=20.0))
+        assert config_hash(NSDConfig(betas=[0.9, 0.999])) == config_hash(NSDConfig())
+        assert len(config_hash(NSDConfig())) == 20
 
-    @pytest.mark.parametrize("name", [f.name for f in dataclasses.fields(TrainerConfig) if f.name not in NON_RESULT_FIELDS])
+    @pytest.mark.parametrize("name", [f.name for f in dataclasses.fields(NSDConfig) if f.name not in NON_RESULT_FIELDS])
     def test_changes_with_every_result_field(self, name):
-        base = TrainerConfig()
+        base = NSDConfig()
         other = dataclasses.replace(base, **{name: _changed(name, getattr(base, name))})
         assert config_hash(other) != config_hash(base)
 
     def test_ignores_presentation_fields(self):
-        assert config_hash(TrainerConfig(progress_bar=False, num_threads=None, checkpoint_every=3)) == config_hash(TrainerConfig())
+        assert config_hash(NSDConfig(progress_bar=False, num_threads=None, checkpoint_every=3)) == config_hash(NSDConfig())
 
     def test_changes_with_format_version(self, monkeypatch):
-        before = config_hash(TrainerConfig())
+        before = config_hash(NSDConfig())
         monkeypatch.setattr(sweep, "RESULT_FORMAT_VERSION", sweep.RESULT_FORMAT_VERSION + 1)
-        assert config_hash(TrainerConfig()) != before
+        assert config_hash(NSDConfig()) != before
 
     def test_extra_hooks_cannot_be_hashed(self):
         with pytest.raises(ValueError, match="extra_hooks"):
-            config_hash(TrainerConfig(extra_hooks=[object()]))
+            config_hash(NSDConfig(extra_hooks=[object()]))
 
 
 class TestAtomicWrite:
@@ -350,7 +350,7 @@ class TestBatchedEngine:
         single = run_sweep(spec, tmp_path / "b", workers=0, progress=False, seeds_per_task=1)
         assert [_strip(a) for a in single.results] == [_strip(b) for b in first.results]
         # the same numbers as the runner itself
-        from torchrl_nsd.trainers.vectorized import SeedBatchedRunner
+        from torchrl_nsd.engines.seed_batched import SeedBatchedRunner
 
         direct = SeedBatchedRunner(first.runs[0].config, seeds=[0, 1, 2]).run()
         assert [r.returns for r in direct] == [r.returns for r in first.results[:3]]
@@ -361,7 +361,7 @@ class TestBatchedEngine:
         assert [x.config for x in b] == [y.config for y in t]
 
     def test_a_failed_task_reports_each_of_its_runs(self, tmp_path, monkeypatch):
-        from torchrl_nsd.trainers import vectorized
+        from torchrl_nsd.engines import seed_batched as vectorized
 
         def boom(self):
             raise RuntimeError("diverged")
@@ -378,10 +378,10 @@ class TestBatchedEngine:
 
 
 def test_env_revision_enters_the_hash(monkeypatch):
-    from torchrl_nsd.envs import MountainCarEnv
+    from torchrl_nsd.envs import VectorMountainCarEnv
 
     cfg = SweepSpec(scenarios=[MC], seeds=1).runs()[0]
     before = cfg.key
-    assert sweep.config_fingerprint(cfg.config, "batched")["env_revision"] == MountainCarEnv.revision
-    monkeypatch.setattr(MountainCarEnv, "revision", MountainCarEnv.revision + 1)
+    assert sweep.config_fingerprint(cfg.config, "batched")["env_revision"] == VectorMountainCarEnv.revision
+    monkeypatch.setattr(VectorMountainCarEnv, "revision", VectorMountainCarEnv.revision + 1)
     assert cfg.key != before

@@ -27,8 +27,8 @@ from .envs import (
     Constant,
     DriftClockHook,
     DriftTransform,
-    MountainCarEnv,
-    PendulumEnv,
+    VectorMountainCarEnv,
+    VectorPendulumEnv,
     RandomWalk,
     Schedule,
     Sinusoid,
@@ -37,17 +37,8 @@ from .envs import (
 )
 from .estimators import PerDecisionISEstimator
 from .objectives import GPOMDPLoss
-from .trainers import (
-    IterationRecorder,
-    NonStationarityDetector,
-    RNGStateHook,
-    TrainerConfig,
-    attach_nsd,
-    make_env,
-    make_policy,
-    make_trainer,
-    reset_adam,
-)
+from .engines import NSDConfig, SeedBatchedRunner, attach_nsd, make_env, make_nsd_trainer, make_policy
+from .hooks import IterationRecorder, NonStationarityDetector, RNGStateHook, reset_adam
 
 __version__ = "0.1.0"
 
@@ -60,17 +51,18 @@ __all__ = [
     "DriftTransform",
     "GPOMDPLoss",
     "IterationRecorder",
-    "MountainCarEnv",
+    "VectorMountainCarEnv",
     "NonStationarityDetector",
-    "PendulumEnv",
+    "VectorPendulumEnv",
     "PerDecisionISEstimator",
     "RNGStateHook",
     "RandomWalk",
+    "SeedBatchedRunner",
     "Schedule",
     "Sinusoid",
     "Step",
     "SumSchedule",
-    "TrainerConfig",
+    "NSDConfig",
     "WindowedCUSUM",
     "arl0",
     "attach_nsd",
@@ -81,7 +73,7 @@ __all__ = [
     "log_d2_gaussian",
     "make_env",
     "make_policy",
-    "make_trainer",
+    "make_nsd_trainer",
     "optimal_target_categorical",
     "optimal_target_gaussian",
     "reset_adam",

@@ -58,7 +58,7 @@ def _add_reproduce(sub):
     p.add_argument("--baseline-regime-lr", action="store_true",
                    help="give the G(PO)MDP baseline NSD-RL's regime learning rate from the activation on")
     p.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE", type=_override,
-                   help="override TrainerConfig fields of every run, e.g. --set num_resamples=200 horizon=100")
+                   help="override NSDConfig fields of every run, e.g. --set num_resamples=200 horizon=100")
     p.add_argument("--engine", choices=["batched", "trainer"], default="batched",
                    help="batched: the seeds of a configuration trained together (fast, default); "
                         "trainer: one TorchRL Trainer per run")
@@ -114,10 +114,10 @@ def _reproduce(args) -> int:
 
 
 def _detect(args) -> int:
-    from .experiments.detection import run
-    from .trainers.factory import TrainerConfig
+    from .experiments.single_run import run
+    from .engines.trainer import NSDConfig
 
-    cfg = TrainerConfig(
+    cfg = NSDConfig(
         env=args.env, iterations=args.iterations, drift_onset=args.onset, drift_slope=args.slope,
         drift_duration=args.duration, activation=args.activation, drift=args.drift, detector=args.detector,
         num_envs=args.num_envs, horizon=args.horizon, num_resamples=args.num_resamples, seed=args.seed,

@@ -24,10 +24,10 @@
 # tiny learning rate (regime 1e-5); on an alarm it **resets Adam** (moments and step count) and
 # restores the adaptation learning rate (0.005), then re-arms.
 #
-# `torchrl_nsd.make_trainer` builds all of this in one call. This tutorial builds the pieces **by
+# `torchrl_nsd.make_nsd_trainer` builds all of this in one call. This tutorial builds the pieces **by
 # hand**, as you would in your own project, and appends NSD-RL to a plain `torchrl.trainers.Trainer`:
 #
-# 1. env: the batched `PendulumEnv` with the paper's drift on θ̇ (`DriftTransform`, Eq. 28–29);
+# 1. env: the batched `VectorPendulumEnv` with the paper's drift on θ̇ (`DriftTransform`, Eq. 28–29);
 # 2. a Gaussian policy, torchrl's `Collector`, the G(PO)MDP loss (`GPOMDPLoss`) and Adam;
 # 3. the hooks: `NonStationarityDetector`, `DriftClockHook` and `IterationRecorder`.
 
@@ -50,7 +50,7 @@ from torchrl_nsd import (
     GPOMDPLoss,
     IterationRecorder,
     NonStationarityDetector,
-    PendulumEnv,
+    VectorPendulumEnv,
     arl0,
     expected_delay,
 )
@@ -77,7 +77,7 @@ else:
 
 # %%
 drift = DriftTransform(ClampedRamp(onset=ONSET, slope=0.2, duration=20), in_keys="observation", index=2)
-env = TransformedEnv(PendulumEnv(num_envs=N, max_steps=T, seed=0), drift)
+env = TransformedEnv(VectorPendulumEnv(num_envs=N, max_steps=T, seed=0), drift)
 
 # %% [markdown]
 # ## 2. Policy, collector, loss, optimizer and a plain Trainer

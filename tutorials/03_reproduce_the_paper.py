@@ -26,7 +26,7 @@
 # * `reproduce` runs them in parallel (one process per core, or Ray with `backend="ray"`), writes
 #   one JSON file per finished run (re-running skips them), then Table 4 and Figure 1.
 # * By default the seeds of one configuration train together as one batched tensor program
-#   (`engine="batched"`, `torchrl_nsd.trainers.vectorized.SeedBatchedRunner`): every seed keeps its
+#   (`engine="batched"`, `torchrl_nsd.engines.seed_batched.SeedBatchedRunner`): every seed keeps its
 #   own random streams, Adam and `NonStationarityDetector`, so its numbers do not depend on which
 #   seeds share its batch. `engine="trainer"` runs one TorchRL `Trainer` per run instead.
 #

@@ -1,6 +1,6 @@
 """Collectors: whole-horizon batched rollouts with torchrl ``Collector``'s batch layout."""
 from __future__ import annotations
 
-from torchrl_nsd.collectors.batched_rollout import BatchedRolloutCollector, UnsupportedRolloutError
+from torchrl_nsd.collectors.tensor_rollout import TensorRolloutCollector, UnsupportedRolloutError
 
-__all__ = ["BatchedRolloutCollector", "UnsupportedRolloutError"]
+__all__ = ["TensorRolloutCollector", "UnsupportedRolloutError"]

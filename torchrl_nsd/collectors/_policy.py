@@ -1,4 +1,4 @@
-"""The policy of a :class:`~torchrl_nsd.collectors.BatchedRolloutCollector` as plain-tensor calls."""
+"""The policy of a :class:`~torchrl_nsd.collectors.TensorRolloutCollector` as plain-tensor calls."""
 from __future__ import annotations
 
 import torch

@@ -7,7 +7,7 @@
 """
 from __future__ import annotations
 
-from .batch_test import ChangeTestResult, change_test, policy_distribution_params
+from .batch_comparison import ChangeTestResult, change_test, policy_distribution_params
 from .bootstrap import BootstrapTestResult, bootstrap_mean_test, welch_statistic
 from .cusum import WindowedCUSUM, arl0, expected_delay, threshold_for_arl0
 from .renyi import log_d2_categorical, log_d2_gaussian

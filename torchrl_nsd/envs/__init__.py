@@ -2,8 +2,8 @@
 from __future__ import annotations
 
 from torchrl_nsd.envs.drift import CLOCKS, DriftClockHook, DriftTransform
-from torchrl_nsd.envs.mountain_car import MountainCarEnv
-from torchrl_nsd.envs.pendulum import PendulumEnv
+from torchrl_nsd.envs.mountain_car import VectorMountainCarEnv
+from torchrl_nsd.envs.pendulum import VectorPendulumEnv
 from torchrl_nsd.envs.schedules import (
     ClampedRamp,
     Constant,
@@ -20,8 +20,8 @@ __all__ = [
     "Constant",
     "DriftClockHook",
     "DriftTransform",
-    "MountainCarEnv",
-    "PendulumEnv",
+    "VectorMountainCarEnv",
+    "VectorPendulumEnv",
     "RandomWalk",
     "Schedule",
     "Sinusoid",

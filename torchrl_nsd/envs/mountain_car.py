@@ -1,7 +1,7 @@
 """Batched continuous Mountain Car with the paper's reward, as a stateless TorchRL env.
 
 The paper's Mountain Car (Section 6, Table 3: batch ``N = 100``, horizon 500) is rllab's
-Box2D ``MountainCarEnv``: reward ``-1 + height`` per step, episode over when
+Box2D ``VectorMountainCarEnv``: reward ``-1 + height`` per step, episode over when
 ``x >= 0.6`` or ``|x| >= 2``, positions and velocities in Box2D units (m, m/s). We keep
 that reward and an absorbing goal, but on the classic continuous mountain-car dynamics of
 gymnasium's ``MountainCarContinuous-v0`` (no Box2D dependency, exactly reproducible):
@@ -34,7 +34,7 @@ Choices (documented deviations from gymnasium, towards rllab):
   the raw velocity observed, G(PO)MDP with Table 3's settings never reached the goal in 300
   iterations (mean return ≈ -350 to -370, 2 seeds), while with paper-unit velocities every
   trajectory reaches it after ~2 iterations (return ≈ -51; study with
-  ``BatchedRolloutCollector`` + ``GPOMDPLoss``, N = 100, T = 500).
+  ``TensorRolloutCollector`` + ``GPOMDPLoss``, N = 100, T = 500).
 
 **Velocity units.** The paper's anomaly adds a clamped ramp ``nu`` (Eq. 29, ``e = 0.09``,
 ``c = 15``, so up to ``e c = 1.35``) to ``x_dot`` in rllab's m/s. rllab's track is
@@ -55,11 +55,11 @@ import math
 import torch
 
 from torchrl_nsd._validation import check_positive_real
-from torchrl_nsd.envs.pendulum import BatchedControlEnv
+from torchrl_nsd.envs.pendulum import VectorControlEnv
 
 __all__ = [
     "GYM_ESCAPE_SPEED",
-    "MountainCarEnv",
+    "VectorMountainCarEnv",
     "PAPER_VELOCITY_SCALE",
     "RLLAB_ESCAPE_SPEED",
     "VALLEY_FLOOR",
@@ -75,7 +75,7 @@ PAPER_VELOCITY_SCALE = GYM_ESCAPE_SPEED / RLLAB_ESCAPE_SPEED
 VALLEY_FLOOR = -math.pi / 6
 
 
-class MountainCarEnv(BatchedControlEnv):
+class VectorMountainCarEnv(VectorControlEnv):
     """``N`` continuous mountain cars: gymnasium dynamics, the paper's ``-1 + height`` reward.
 
     Observation ``[x, x_dot]`` with ``x_dot`` in the paper's m/s (key ``"observation"``; the
@@ -93,7 +93,7 @@ class MountainCarEnv(BatchedControlEnv):
         seed: seed of the env's generator (``None``: drawn from torch's global RNG).
 
     Examples:
-        >>> env = MountainCarEnv(num_envs=3, seed=0)
+        >>> env = VectorMountainCarEnv(num_envs=3, seed=0)
         >>> td = env.rollout(500, break_when_any_done=False)
         >>> td["next", "observation"].shape
         torch.Size([3, 500, 2])

@@ -23,8 +23,8 @@ partial resets, :class:`~torchrl.envs.SerialEnv` and the collectors just work:
 * ``"step_count"``: ``[N, 1]`` int64; ``truncated`` is set when it reaches ``max_steps``.
   (Same key as :class:`~torchrl.envs.StepCounter`, which is therefore not needed.)
 
-:class:`BatchedControlEnv` holds what this env shares with
-:class:`~torchrl_nsd.envs.mountain_car.MountainCarEnv` (specs, seeding, resets).
+:class:`VectorControlEnv` holds what this env shares with
+:class:`~torchrl_nsd.envs.mountain_car.VectorMountainCarEnv` (specs, seeding, resets).
 """
 from __future__ import annotations
 
@@ -37,7 +37,7 @@ from torchrl.envs import EnvBase
 
 from torchrl_nsd._validation import check_positive_int, check_seed
 
-__all__ = ["BatchedControlEnv", "PendulumEnv", "angle_normalize"]
+__all__ = ["VectorControlEnv", "VectorPendulumEnv", "angle_normalize"]
 
 _FLOAT_DTYPES = (torch.float32, torch.float64)
 
@@ -67,14 +67,14 @@ def _check_device(device) -> torch.device:
     return device
 
 
-class BatchedControlEnv(EnvBase):
+class VectorControlEnv(EnvBase):
     """Base for the batched classic-control envs: specs, seeding, (partial) resets.
 
     Subclasses set the class attributes ``obs_low``/``obs_high`` (observation bounds),
     ``action_low``/``action_high``, ``state_dim``, and implement three pure-tensor
     functions: :meth:`_initial_state`, :meth:`_observation` and :meth:`dynamics`.
     ``_reset`` and ``_step`` wrap them in tensordicts; a whole-horizon rollout on plain
-    tensors (:class:`~torchrl_nsd.collectors.BatchedRolloutCollector`) calls the same
+    tensors (:class:`~torchrl_nsd.collectors.TensorRolloutCollector`) calls the same
     three functions, so the physics is written once.
 
     Args:
@@ -89,7 +89,7 @@ class BatchedControlEnv(EnvBase):
             from torch's global generator (so ``torch.manual_seed`` makes it reproducible).
 
     Examples:
-        >>> env = PendulumEnv(num_envs=2, seed=0)  # a concrete subclass
+        >>> env = VectorPendulumEnv(num_envs=2, seed=0)  # a concrete subclass
         >>> td = env.reset()
         >>> sorted(td.keys())
         ['done', 'observation', 'state', 'step_count', 'terminated', 'truncated']
@@ -277,7 +277,7 @@ class BatchedControlEnv(EnvBase):
         )
 
 
-class PendulumEnv(BatchedControlEnv):
+class VectorPendulumEnv(VectorControlEnv):
     """``N`` gymnasium ``Pendulum-v1`` pendulums stepped as one batched tensor program.
 
     Observation ``[cos theta, sin theta, theta_dot]`` (key ``"observation"``), action
@@ -296,7 +296,7 @@ class PendulumEnv(BatchedControlEnv):
         seed: seed of the env's generator (``None``: drawn from torch's global RNG).
 
     Examples:
-        >>> env = PendulumEnv(num_envs=4, seed=0)
+        >>> env = VectorPendulumEnv(num_envs=4, seed=0)
         >>> td = env.rollout(200, break_when_any_done=False)
         >>> td["next", "reward"].shape
         torch.Size([4, 200, 1])

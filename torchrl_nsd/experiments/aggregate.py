@@ -2,7 +2,7 @@
 
 Table 4 (Section 6), over the PG-NSD-RL runs of one configuration, with î the first detection:
 a false positive when î < i*, a false negative when there is none by iteration I − 1, and the
-detection delay î − i* of the correct detections (:func:`~torchrl_nsd.experiments.detection.classify_detection`).
+detection delay î − i* of the correct detections (:func:`~torchrl_nsd.experiments.single_run.classify_detection`).
 FPR and FNR are the fractions of runs with that outcome; DD and DD std are the mean and the
 sample standard deviation (ddof = 1) of the delays of the correct detections.
 """
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .detection import RunResult
+from .single_run import RunResult
 from .stats import mean_confidence_band
 from .sweep import PAPER_SCENARIOS, SweepRun
 
@@ -76,7 +76,7 @@ def table4_rows(runs: Sequence[SweepRun], results: Sequence[RunResult | None]) -
 
     Examples:
         >>> from torchrl_nsd.experiments.sweep import SweepSpec
-        >>> from torchrl_nsd.experiments.detection import RunResult
+        >>> from torchrl_nsd.experiments.single_run import RunResult
         >>> runs = SweepSpec(scenarios=["pendulum-e0.2-c20-i300"], seeds=3, algorithms=["nsd_rl"]).runs()
         >>> mk = lambda det: RunResult({"drift_onset": 300}, [], [det], det, *({304: ("true_positive", 4),
         ...     306: ("true_positive", 6), 120: ("false_positive", None)}[det]), 0.0)
@@ -127,7 +127,7 @@ def figure1_panels(runs: Sequence[SweepRun], results: Sequence[RunResult | None]
 
     Examples:
         >>> from torchrl_nsd.experiments.sweep import SweepSpec
-        >>> from torchrl_nsd.experiments.detection import RunResult
+        >>> from torchrl_nsd.experiments.single_run import RunResult
         >>> runs = SweepSpec(scenarios=["pendulum-e0.2-c20-i300"], seeds=2, algorithms=["gpomdp"]).runs()
         >>> res = [RunResult({"drift_onset": 300, "drift_duration": 20}, [0.0, 1.0], [], None,
         ...                  "false_negative", None, 0.0) for _ in runs]

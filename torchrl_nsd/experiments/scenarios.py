@@ -10,7 +10,7 @@ from dataclasses import dataclass
 __all__ = ["Scenario", "PAPER_SCENARIOS", "ALGORITHMS"]
 
 ALGORITHMS = {"nsd_rl": True, "gpomdp": False}
-"""Algorithm name → ``TrainerConfig.detector`` (PG-NSD-RL, or the vanilla G(PO)MDP baseline)."""
+"""Algorithm name → ``NSDConfig.detector`` (PG-NSD-RL, or the vanilla G(PO)MDP baseline)."""
 
 
 @dataclass(frozen=True)
@@ -27,7 +27,7 @@ class Scenario:
         iterations: I.
         paper: the paper's Table 4 row (``fpr``, ``fnr``, ``dd``, ``dd_std``); ``None`` where
             the paper does not report it (e = 0.2, c = 10: "equivalent" to c = 20).
-        quick: the :class:`TrainerConfig` overrides of the scaled-down quick mode.
+        quick: the :class:`NSDConfig` overrides of the scaled-down quick mode.
 
     Examples:
         >>> s = PAPER_SCENARIOS["pendulum-e0.2-c20-i300"]

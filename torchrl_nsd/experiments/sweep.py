@@ -1,6 +1,6 @@
 """The paper's Section 6 experiments as a resumable multi-seed sweep (Table 4, Figure 1).
 
-A :class:`SweepSpec` lists one :class:`~torchrl_nsd.trainers.TrainerConfig` per
+A :class:`SweepSpec` lists one :class:`~torchrl_nsd.NSDConfig` per
 (configuration, algorithm, seed): the five drifts of Section 6 (four on Pendulum, one on
 Mountain Car), each run by PG-NSD-RL (``detector=True``) and by the vanilla G(PO)MDP baseline
 (``detector=False``), with the Table 3 hyper-parameters and K = 3, α = 0.05, k = 10.
@@ -25,9 +25,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from .._validation import check_choice, check_positive_int
-from ..trainers.factory import TrainerConfig
+from ..engines.trainer import NSDConfig
 from . import _executors
-from .detection import RunResult
+from .single_run import RunResult
 from .scenarios import ALGORITHMS, PAPER_SCENARIOS, Scenario
 
 __all__ = [
@@ -54,13 +54,13 @@ RESULT_FORMAT_VERSION = 1
 
 ENGINES = ("batched", "trainer")
 """How runs execute: ``"batched"``, many seeds of one configuration as one batched program
-(:class:`~torchrl_nsd.trainers.vectorized.SeedBatchedRunner`, the fast default), or
+(:class:`~torchrl_nsd.engines.seed_batched.SeedBatchedRunner`, the fast default), or
 ``"trainer"``, one TorchRL :class:`~torchrl.trainers.Trainer` per run
-(:func:`~torchrl_nsd.trainers.make_trainer`). The two draw their random numbers differently
+(:func:`~torchrl_nsd.make_nsd_trainer`). The two draw their random numbers differently
 (the same distributions, not the same values), so the engine is part of a run's hash."""
 
-# TrainerConfig fields that do not change a run's numbers; every other field (including any
-# field added to TrainerConfig later) enters the hash.
+# NSDConfig fields that do not change a run's numbers; every other field (including any
+# field added to NSDConfig later) enters the hash.
 NON_RESULT_FIELDS = frozenset({"progress_bar", "num_threads", "checkpoint_path", "checkpoint_every", "extra_hooks"})
 
 def _normalise(value):
@@ -79,15 +79,15 @@ def _normalise(value):
 
 
 def _env_classes() -> dict:
-    from ..envs import MountainCarEnv, PendulumEnv
+    from ..envs import VectorMountainCarEnv, VectorPendulumEnv
 
-    return {"pendulum": PendulumEnv, "mountain_car": MountainCarEnv}
+    return {"pendulum": VectorPendulumEnv, "mountain_car": VectorMountainCarEnv}
 
 
 _ENV_CLASSES = _env_classes()
 
 
-def config_fingerprint(cfg: TrainerConfig, engine: str = "trainer") -> dict:
+def config_fingerprint(cfg: NSDConfig, engine: str = "trainer") -> dict:
     """Every field of ``cfg`` that affects a run's results, plus the code and format versions
     and, for an engine other than ``"trainer"``, the engine (:data:`ENGINES`).
 
@@ -111,12 +111,12 @@ def config_fingerprint(cfg: TrainerConfig, engine: str = "trainer") -> dict:
     return out
 
 
-def config_hash(cfg: TrainerConfig, engine: str = "trainer") -> str:
+def config_hash(cfg: NSDConfig, engine: str = "trainer") -> str:
     """A stable hash (20 hex digits of SHA-256) of :func:`config_fingerprint`; the run's file name.
 
     Examples:
-        >>> a, b = TrainerConfig(seed=0), TrainerConfig(seed=1)
-        >>> config_hash(a) == config_hash(TrainerConfig(seed=0)), config_hash(a) == config_hash(b)
+        >>> a, b = NSDConfig(seed=0), NSDConfig(seed=1)
+        >>> config_hash(a) == config_hash(NSDConfig(seed=0)), config_hash(a) == config_hash(b)
         (True, False)
         >>> config_hash(a) == config_hash(a, engine="batched")
         False
@@ -132,7 +132,7 @@ class SweepRun:
     scenario: str
     algorithm: str
     seed: int
-    config: TrainerConfig
+    config: NSDConfig
     engine: str = "trainer"
 
     @property
@@ -151,7 +151,7 @@ class SweepSpec:
         quick: the scaled-down mode of each :class:`Scenario` (fewer iterations, smaller batches).
         baseline_regime_lr: give the baseline NSD-RL's learning-rate schedule (1e-5 from the
             activation on); default: the baseline keeps Adam's 0.005 throughout.
-        overrides: further :class:`TrainerConfig` fields applied to every run (e.g.
+        overrides: further :class:`NSDConfig` fields applied to every run (e.g.
             ``{"num_resamples": 200}``); applied last.
         engine: ``"batched"`` (default: the seeds of a configuration trained together, see
             :data:`ENGINES`) or ``"trainer"`` (one TorchRL Trainer per run).
@@ -184,7 +184,7 @@ class SweepSpec:
             check_choice("scenario", name, set(PAPER_SCENARIOS))
         for name in self.algorithms:
             check_choice("algorithm", name, set(ALGORITHMS))
-        known = {f.name for f in dataclasses.fields(TrainerConfig)}
+        known = {f.name for f in dataclasses.fields(NSDConfig)}
         for key in self.overrides:
             check_choice("override", key, known - {"seed", "detector", "extra_hooks"})
         if isinstance(self.seeds, int):
@@ -197,8 +197,8 @@ class SweepSpec:
     def seed_list(self) -> list[int]:
         return list(range(self.seeds)) if isinstance(self.seeds, int) else list(self.seeds)
 
-    def scenario_config(self, name: str, algorithm: str, seed: int) -> TrainerConfig:
-        """The :class:`TrainerConfig` of one run."""
+    def scenario_config(self, name: str, algorithm: str, seed: int) -> NSDConfig:
+        """The :class:`NSDConfig` of one run."""
         s = PAPER_SCENARIOS[name]
         kw = dict(
             env=s.env, drift=True, drift_slope=s.drift_slope, drift_duration=s.drift_duration,
@@ -209,7 +209,7 @@ class SweepSpec:
         if self.quick:
             kw.update(s.quick)
         kw.update(self.overrides)
-        return TrainerConfig(**kw)
+        return NSDConfig(**kw)
 
     def runs(self) -> list[SweepRun]:
         """Every run, ordered by scenario, then algorithm, then seed."""
@@ -244,7 +244,7 @@ class SweepOutcome:
     run_dir: Path
 
 
-def execute_run(cfg: TrainerConfig) -> dict:
+def execute_run(cfg: NSDConfig) -> dict:
     """Train one run in the current process (one torch thread) and return its result as a dict.
 
     The function every backend calls for the ``"trainer"`` engine: a local worker process, a
@@ -252,19 +252,19 @@ def execute_run(cfg: TrainerConfig) -> dict:
     """
     import torch
 
-    from .detection import run
+    from .single_run import run
 
     torch.set_num_threads(1)
     cfg = dataclasses.replace(cfg, progress_bar=False, num_threads=1)
     return asdict(run(cfg))
 
 
-def execute_runs(task: tuple[str, list[TrainerConfig]]) -> list[dict]:
+def execute_runs(task: tuple[str, list[NSDConfig]]) -> list[dict]:
     """Run one task ``(engine, configs)`` in the current process; one result dict per config.
 
     ``"trainer"``: each config by :func:`execute_run`. ``"batched"``: configs that differ
     only in their seed, trained together by
-    :class:`~torchrl_nsd.trainers.vectorized.SeedBatchedRunner` (one torch thread).
+    :class:`~torchrl_nsd.engines.seed_batched.SeedBatchedRunner` (one torch thread).
     """
     engine, configs = task
     check_choice("engine", engine, set(ENGINES))
@@ -272,7 +272,7 @@ def execute_runs(task: tuple[str, list[TrainerConfig]]) -> list[dict]:
         return [execute_run(cfg) for cfg in configs]
     import torch
 
-    from ..trainers.vectorized import SeedBatchedRunner
+    from ..engines.seed_batched import SeedBatchedRunner
 
     torch.set_num_threads(1)
     shared = [_seedless(c) for c in configs]
@@ -282,7 +282,7 @@ def execute_runs(task: tuple[str, list[TrainerConfig]]) -> list[dict]:
     return [asdict(r) for r in SeedBatchedRunner(cfg, [c.seed for c in configs]).run()]
 
 
-def _seedless(cfg: TrainerConfig) -> str:
+def _seedless(cfg: NSDConfig) -> str:
     fp = config_fingerprint(cfg)
     fp["config"].pop("seed")
     return json.dumps(fp, sort_keys=True)

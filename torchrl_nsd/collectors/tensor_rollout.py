@@ -6,16 +6,16 @@ policy's :class:`~tensordict.nn.TensorDictModule` once per time step: for the pa
 bookkeeping of each step costs far more than its maths, and one learning iteration of the
 :class:`~torchrl.trainers.Trainer` is 7-8x slower than a bare torch loop.
 
-:class:`BatchedRolloutCollector` keeps the collector interface (iterator, ``set_seed``,
+:class:`TensorRolloutCollector` keeps the collector interface (iterator, ``set_seed``,
 ``state_dict``, ``shutdown``, ...) and the batch layout, but runs the ``T`` steps as one
 tensor program: the env's own pure-tensor functions (``_initial_state``, ``_observation``,
-``dynamics`` of :class:`~torchrl_nsd.envs.pendulum.BatchedControlEnv`), the policy's
+``dynamics`` of :class:`~torchrl_nsd.envs.pendulum.VectorControlEnv`), the policy's
 ``nn.Module`` on plain tensors, and each :class:`~torchrl_nsd.envs.DriftTransform`'s own
 perturbation at its current clock. It consumes the env's and torch's random streams exactly
 as ``Collector(reset_at_each_iter=...)`` does (same draws, same order, including the
 auto-resets after ``done``), so with the same seeds both produce the same batch.
 
-Supported: a :class:`~torchrl_nsd.envs.pendulum.BatchedControlEnv`, bare or in a
+Supported: a :class:`~torchrl_nsd.envs.pendulum.VectorControlEnv`, bare or in a
 ``TransformedEnv`` whose transforms are ``DriftTransform(clock="iteration")``; a
 ``ProbabilisticActor`` made of plain ``TensorDictModule``\\ s. Anything else raises
 :class:`UnsupportedRolloutError` (use torchrl's ``Collector`` then).
@@ -37,17 +37,17 @@ from torchrl.envs.utils import ExplorationType
 from torchrl_nsd._validation import check_positive_int
 from torchrl_nsd.collectors._policy import UnsupportedRolloutError, _PolicyPlan
 from torchrl_nsd.envs.drift import DriftTransform
-from torchrl_nsd.envs.pendulum import BatchedControlEnv
+from torchrl_nsd.envs.pendulum import VectorControlEnv
 
-__all__ = ["BatchedRolloutCollector", "UnsupportedRolloutError"]
+__all__ = ["TensorRolloutCollector", "UnsupportedRolloutError"]
 
-# entries a step of a BatchedControlEnv produces (and a DriftTransform may perturb)
+# entries a step of a VectorControlEnv produces (and a DriftTransform may perturb)
 _STEP_KEYS = ("observation", "state", "reward")
 
 logger = logging.getLogger(__name__)
 
 
-def _split_env(env: EnvBase) -> tuple[BatchedControlEnv, list[DriftTransform]]:
+def _split_env(env: EnvBase) -> tuple[VectorControlEnv, list[DriftTransform]]:
     """The base env and its drift transforms (in order); raises if anything else is there."""
     transforms: list = []
     base = env
@@ -55,20 +55,20 @@ def _split_env(env: EnvBase) -> tuple[BatchedControlEnv, list[DriftTransform]]:
         base = env.base_env
         t = env.transform
         transforms = list(t.transforms) if isinstance(t, Compose) else [t]
-    if not isinstance(base, BatchedControlEnv) or len(base.batch_size) != 1:
+    if not isinstance(base, VectorControlEnv) or len(base.batch_size) != 1:
         raise UnsupportedRolloutError(
-            f"BatchedRolloutCollector needs a BatchedControlEnv (PendulumEnv, MountainCarEnv), "
+            f"TensorRolloutCollector needs a VectorControlEnv (VectorPendulumEnv, VectorMountainCarEnv), "
             f"bare or in a TransformedEnv; got {type(base).__name__}. Use torchrl's Collector."
         )
     for t in transforms:
         if type(t) is not DriftTransform:
             raise UnsupportedRolloutError(
-                f"BatchedRolloutCollector only reproduces DriftTransform, got {type(t).__name__}. "
+                f"TensorRolloutCollector only reproduces DriftTransform, got {type(t).__name__}. "
                 "Use torchrl's Collector."
             )
         if t.clock_type != "iteration":
             raise UnsupportedRolloutError(
-                f"BatchedRolloutCollector needs DriftTransform(clock='iteration') (constant within "
+                f"TensorRolloutCollector needs DriftTransform(clock='iteration') (constant within "
                 f"a batch), got clock={t.clock_type!r}. Use torchrl's Collector."
             )
         bad = [k for k in t.in_keys if k not in _STEP_KEYS]
@@ -106,7 +106,7 @@ class _BatchDrift:
         return values
 
 
-class BatchedRolloutCollector(BaseCollector):
+class TensorRolloutCollector(BaseCollector):
     """Whole-horizon rollouts of a batched control env, laid out as torchrl's ``Collector``.
 
     Each batch is a ``[N, T]`` tensordict (``T = frames_per_batch // N``) with the keys,
@@ -118,7 +118,7 @@ class BatchedRolloutCollector(BaseCollector):
     episode continues in the row, with a new trajectory id (``Collector``'s layout).
 
     Args:
-        env: a :class:`~torchrl_nsd.envs.pendulum.BatchedControlEnv`, optionally in a
+        env: a :class:`~torchrl_nsd.envs.pendulum.VectorControlEnv`, optionally in a
             ``TransformedEnv`` of :class:`~torchrl_nsd.envs.DriftTransform` (``"iteration"``
             clock; the drift is read once per batch with :meth:`DriftTransform.current_drift`).
         policy: a ``ProbabilisticActor`` built from plain ``TensorDictModule``\\ s, on the
@@ -136,10 +136,10 @@ class BatchedRolloutCollector(BaseCollector):
 
     Examples:
         >>> from torchrl.envs import TransformedEnv
-        >>> from torchrl_nsd.envs import DriftTransform, PendulumEnv, Step
-        >>> from torchrl_nsd.trainers import make_policy
-        >>> env = TransformedEnv(PendulumEnv(4, max_steps=10, seed=0), DriftTransform(Step(0, 1.0), index=2))
-        >>> collector = BatchedRolloutCollector(env, make_policy(env), frames_per_batch=40, total_frames=80)
+        >>> from torchrl_nsd.envs import DriftTransform, VectorPendulumEnv, Step
+        >>> from torchrl_nsd import make_policy
+        >>> env = TransformedEnv(VectorPendulumEnv(4, max_steps=10, seed=0), DriftTransform(Step(0, 1.0), index=2))
+        >>> collector = TensorRolloutCollector(env, make_policy(env), frames_per_batch=40, total_frames=80)
         >>> batches = list(collector)
         >>> len(batches), batches[0].batch_size, float(batches[0]["next", "drift"][0, 0])
         (2, torch.Size([4, 10]), 1.0)
@@ -191,7 +191,7 @@ class BatchedRolloutCollector(BaseCollector):
             _split_env(env)
             _PolicyPlan(policy, exploration_type)
         except UnsupportedRolloutError as err:
-            logger.info("BatchedRolloutCollector not used: %s", err)
+            logger.info("TensorRolloutCollector not used: %s", err)
             return False
         return True
 
@@ -287,7 +287,7 @@ class BatchedRolloutCollector(BaseCollector):
     def reset(self, index=None, **kwargs) -> None:
         """Resets every env (new trajectories); partial resets are not supported."""
         if index is not None:
-            raise UnsupportedRolloutError("BatchedRolloutCollector.reset does not support index")
+            raise UnsupportedRolloutError("TensorRolloutCollector.reset does not support index")
         self._carrier = self._reset_carrier()
 
     def set_seed(self, seed: int, static_seed: bool = False) -> int:

@@ -1,4 +1,4 @@
-"""BatchedRolloutCollector reproduces torchrl's Collector batch for batch (same seeds, same values)."""
+"""TensorRolloutCollector reproduces torchrl's Collector batch for batch (same seeds, same values)."""
 from __future__ import annotations
 
 import pytest
@@ -10,23 +10,23 @@ from torchrl.envs import Compose, StepCounter, TransformedEnv
 from torchrl.envs.utils import ExplorationType
 from torchrl.modules import ProbabilisticActor, TanhNormal
 
-from torchrl_nsd.collectors import BatchedRolloutCollector, UnsupportedRolloutError
-from torchrl_nsd.envs import ClampedRamp, Constant, DriftTransform, MountainCarEnv, PendulumEnv, Step
-from torchrl_nsd.trainers import TrainerConfig, make_env, make_policy, make_trainer
+from torchrl_nsd.collectors import TensorRolloutCollector, UnsupportedRolloutError
+from torchrl_nsd.envs import ClampedRamp, Constant, DriftTransform, VectorMountainCarEnv, VectorPendulumEnv, Step
+from torchrl_nsd import NSDConfig, make_env, make_policy, make_nsd_trainer
 
 N, T = 6, 30
 
 
 def _pendulum(seed=3):
     return TransformedEnv(
-        PendulumEnv(N, max_steps=T, seed=seed), DriftTransform(ClampedRamp(onset=1, slope=0.5, duration=5), index=2)
+        VectorPendulumEnv(N, max_steps=T, seed=seed), DriftTransform(ClampedRamp(onset=1, slope=0.5, duration=5), index=2)
     )
 
 
 def _mountain_car(seed=5):
     # a constant push on the velocity *state* makes cars reach the goal: episodes end mid-row
     return TransformedEnv(
-        MountainCarEnv(N, max_steps=40, seed=seed),
+        VectorMountainCarEnv(N, max_steps=40, seed=seed),
         Compose(
             DriftTransform(Constant(0.004), in_keys=["state"], index=1, drift_key="push"),
             DriftTransform(Step(1, 0.5), in_keys=["observation", "reward"]),
@@ -64,7 +64,7 @@ class TestEquivalenceWithCollector:
     def test_pendulum_same_batches(self, reset_at_each_iter):
         kw = {"reset_at_each_iter": reset_at_each_iter}
         ref = _collect(Collector, _pendulum, **kw)
-        fast = _collect(BatchedRolloutCollector, _pendulum, **kw)
+        fast = _collect(TensorRolloutCollector, _pendulum, **kw)
         for a, b in zip(ref, fast, strict=True):
             _assert_same(a, b)
         expected = {"observation", "action", "action_log_prob", "loc", "scale", "drift", "state", "step_count",
@@ -74,7 +74,7 @@ class TestEquivalenceWithCollector:
         assert set(fast[0].keys(True, True)) == expected
 
     def test_drift_is_applied_per_iteration(self):
-        fast = _collect(BatchedRolloutCollector, _pendulum, batches=4, reset_at_each_iter=True)
+        fast = _collect(TensorRolloutCollector, _pendulum, batches=4, reset_at_each_iter=True)
         drifts = [float(b["next", "drift"][0, 0]) for b in fast]
         assert drifts == pytest.approx([0.0, 0.0, 0.5, 1.0])
         for b, nu in zip(fast, drifts):
@@ -88,7 +88,7 @@ class TestEquivalenceWithCollector:
     def test_mountain_car_early_termination_and_auto_reset(self, reset_at_each_iter):
         kw = {"reset_at_each_iter": reset_at_each_iter, "horizon": 60}
         ref = _collect(Collector, _mountain_car, **kw)
-        fast = _collect(BatchedRolloutCollector, _mountain_car, **kw)
+        fast = _collect(TensorRolloutCollector, _mountain_car, **kw)
         for a, b in zip(ref, fast, strict=True):
             _assert_same(a, b)
         batch = fast[0]
@@ -115,14 +115,14 @@ class TestEquivalenceWithCollector:
                 )
         kw = {"batches": 2, "policy_fn": policy_fn, "exploration_type": exploration}
         ref = _collect(Collector, _pendulum, **kw)
-        fast = _collect(BatchedRolloutCollector, _pendulum, **kw)
+        fast = _collect(TensorRolloutCollector, _pendulum, **kw)
         for a, b in zip(ref, fast, strict=True):
             _assert_same(a, b)
 
 
 class TestCollectorInterface:
     def test_frames_length_and_stop(self):
-        collector = BatchedRolloutCollector(_pendulum(), make_policy(_pendulum()), frames_per_batch=N * 5,
+        collector = TensorRolloutCollector(_pendulum(), make_policy(_pendulum()), frames_per_batch=N * 5,
                                             total_frames=N * 5 * 3)
         assert len(collector) == 3 and collector.frames_per_batch == 5
         assert [b.batch_size for b in collector] == [torch.Size([N, 5])] * 3
@@ -131,7 +131,7 @@ class TestCollectorInterface:
         def run(seed):
             env = _pendulum()
             torch.manual_seed(0)
-            collector = BatchedRolloutCollector(env, make_policy(env), frames_per_batch=N * 10, total_frames=N * 20)
+            collector = TensorRolloutCollector(env, make_policy(env), frames_per_batch=N * 10, total_frames=N * 20)
             out_seed = collector.set_seed(seed)
             torch.manual_seed(seed)
             return out_seed, [b["next", "observation"] for b in collector]
@@ -143,7 +143,7 @@ class TestCollectorInterface:
 
     def test_state_dict_round_trip(self):
         env = _pendulum()
-        collector = BatchedRolloutCollector(env, make_policy(env), frames_per_batch=N * 5, total_frames=N * 50)
+        collector = TensorRolloutCollector(env, make_policy(env), frames_per_batch=N * 5, total_frames=N * 50)
         it = iter(collector)
         next(it), next(it)
         env.transform.set_clock(4)
@@ -152,7 +152,7 @@ class TestCollectorInterface:
                         auto_register_policy_transforms=False)
         assert set(sd) == set(ref.state_dict())
         env2 = _pendulum()
-        restored = BatchedRolloutCollector(env2, make_policy(env2), frames_per_batch=N * 5, total_frames=N * 50)
+        restored = TensorRolloutCollector(env2, make_policy(env2), frames_per_batch=N * 5, total_frames=N * 50)
         restored.load_state_dict(sd)
         assert restored._frames == collector._frames and restored._iter == collector._iter
         assert env2.transform.clock == 4
@@ -165,7 +165,7 @@ class TestCollectorInterface:
     def test_update_policy_weights(self):
         env = _pendulum()
         policy = make_policy(env)
-        collector = BatchedRolloutCollector(env, policy, frames_per_batch=N * 5)
+        collector = TensorRolloutCollector(env, policy, frames_per_batch=N * 5)
         collector.update_policy_weights_()  # in place: a no-op
         other = make_policy(env)
         collector.update_policy_weights_(other)
@@ -175,8 +175,8 @@ class TestCollectorInterface:
     @pytest.mark.parametrize(
         "make_bad",
         [
-            lambda: (TransformedEnv(PendulumEnv(N, max_steps=T), StepCounter()), None),
-            lambda: (TransformedEnv(PendulumEnv(N), DriftTransform(Step(1, 1.0), clock="steps")), None),
+            lambda: (TransformedEnv(VectorPendulumEnv(N, max_steps=T), StepCounter()), None),
+            lambda: (TransformedEnv(VectorPendulumEnv(N), DriftTransform(Step(1, 1.0), clock="steps")), None),
             lambda: (_pendulum(), TensorDictModule(nn.Linear(3, 1), in_keys=["observation"], out_keys=["action"])),
         ],
         ids=["other-transform", "steps-clock", "deterministic-module"],
@@ -185,8 +185,8 @@ class TestCollectorInterface:
         env, policy = make_bad()
         policy = make_policy(env) if policy is None else policy
         with pytest.raises(UnsupportedRolloutError, match="Collector"):
-            BatchedRolloutCollector(env, policy, frames_per_batch=N * 5)
-        assert not BatchedRolloutCollector.supports(env, policy)
+            TensorRolloutCollector(env, policy, frames_per_batch=N * 5)
+        assert not TensorRolloutCollector.supports(env, policy)
 
 
 class TestInTrainer:
@@ -195,8 +195,8 @@ class TestInTrainer:
                       drift_onset=1, drift_slope=1.0)
         results = {}
         for fast in (True, False):
-            trainer, hooks = make_trainer(TrainerConfig(fast_collector=fast, **kwargs))
-            assert isinstance(trainer.collector, BatchedRolloutCollector) == fast
+            trainer, hooks = make_nsd_trainer(NSDConfig(fast_collector=fast, **kwargs))
+            assert isinstance(trainer.collector, TensorRolloutCollector) == fast
             trainer.train()
             params = [p.detach().clone() for p in hooks["policy"].parameters()]
             results[fast] = (hooks["recorder"].rows, params, hooks["detector"].history)
@@ -209,12 +209,12 @@ class TestInTrainer:
             assert torch.equal(p, q)
 
     def test_mountain_car_trainer_runs(self):
-        trainer, hooks = make_trainer(env="mountain_car", num_envs=4, horizon=30, iterations=2, progress_bar=False)
-        assert isinstance(trainer.collector, BatchedRolloutCollector)
+        trainer, hooks = make_nsd_trainer(env="mountain_car", num_envs=4, horizon=30, iterations=2, progress_bar=False)
+        assert isinstance(trainer.collector, TensorRolloutCollector)
         trainer.train()
         assert len(hooks["recorder"].rows) == 2
 
     def test_factory_env_is_supported(self):
         for env_name in ("pendulum", "mountain_car"):
-            env = make_env(TrainerConfig(env=env_name, num_envs=2, horizon=5))
-            assert BatchedRolloutCollector.supports(env, make_policy(env))
+            env = make_env(NSDConfig(env=env_name, num_envs=2, horizon=5))
+            assert TensorRolloutCollector.supports(env, make_policy(env))

@@ -1,5 +1,5 @@
 """SeedBatchedRunner against independent oracles: gymnasium's Pendulum, GPOMDPLoss's gradient,
-the one-test change_test, make_trainer's initial parameters, and per-seed independence."""
+the one-test change_test, make_nsd_trainer's initial parameters, and per-seed independence."""
 from __future__ import annotations
 
 import copy
@@ -13,8 +13,8 @@ from tensordict import TensorDict
 
 from torchrl_nsd.detection import change_test
 from torchrl_nsd.objectives import GPOMDPLoss
-from torchrl_nsd.trainers import TrainerConfig, make_trainer
-from torchrl_nsd.trainers.vectorized import SeedBatchedRunner
+from torchrl_nsd import NSDConfig, make_nsd_trainer
+from torchrl_nsd.engines.seed_batched import SeedBatchedRunner
 
 SMALL = dict(num_envs=6, horizon=12, progress_bar=False, num_resamples=200)
 
@@ -40,10 +40,10 @@ def _seed_td(batch, j):
 
 
 def test_initial_parameters_are_make_trainers():
-    cfg = TrainerConfig(**SMALL, iterations=1)
+    cfg = NSDConfig(**SMALL, iterations=1)
     runner = SeedBatchedRunner(cfg, seeds=[3, 7])
     for j, seed in enumerate([3, 7]):
-        _, hooks = make_trainer(TrainerConfig(**SMALL, iterations=1, seed=seed))
+        _, hooks = make_nsd_trainer(NSDConfig(**SMALL, iterations=1, seed=seed))
         ref = dict(hooks["policy"].named_parameters())
         got = dict(runner.policies[j].named_parameters())
         assert ref.keys() == got.keys()
@@ -52,7 +52,7 @@ def test_initial_parameters_are_make_trainers():
 
 
 def test_rollout_matches_gymnasium_pendulum():
-    cfg = TrainerConfig(**{**SMALL, "horizon": 30}, iterations=1, drift=False)
+    cfg = NSDConfig(**{**SMALL, "horizon": 30}, iterations=1, drift=False)
     runner = SeedBatchedRunner(cfg, seeds=[0, 1])
     batch = runner.collect()
     env = gym.make("Pendulum-v1").unwrapped
@@ -72,8 +72,8 @@ def test_rollout_matches_gymnasium_pendulum():
 def test_drift_is_eq29_on_theta_dot(iteration, nu):
     # Eq. 29 by hand with e = 0.5, c = 4, i* = 0: ν_i = e·min(i, c)
     kw = dict(**SMALL, iterations=1, drift_onset=0, drift_slope=0.5, drift_duration=4)
-    drifting = SeedBatchedRunner(TrainerConfig(**kw), seeds=[0])
-    still = SeedBatchedRunner(TrainerConfig(**kw, drift=False), seeds=[0])
+    drifting = SeedBatchedRunner(NSDConfig(**kw), seeds=[0])
+    still = SeedBatchedRunner(NSDConfig(**kw, drift=False), seeds=[0])
     drifting.iteration = still.iteration = iteration
     a, b = drifting.collect()["observation"][0, :, 0], still.collect()["observation"][0, :, 0]
     # the same initial states (the seed's env generator); only θ̇ (index 2) is shifted by ν
@@ -82,7 +82,7 @@ def test_drift_is_eq29_on_theta_dot(iteration, nu):
 
 
 def test_gradient_equals_gpomdp_loss_per_seed():
-    cfg = TrainerConfig(**SMALL, iterations=1)
+    cfg = NSDConfig(**SMALL, iterations=1)
     runner = SeedBatchedRunner(cfg, seeds=[0, 5, 9])
     batch = runner.collect()
     runner.backward(batch)
@@ -111,7 +111,7 @@ class _Recording(SeedBatchedRunner):
 
 
 def test_change_tests_equal_one_test_change_test():
-    cfg = TrainerConfig(**SMALL, iterations=6, activation=0, window=2, drift_onset=2, drift_slope=0.3)
+    cfg = NSDConfig(**SMALL, iterations=6, activation=0, window=2, drift_onset=2, drift_slope=0.3)
     seeds = [2, 4, 5, 7, 8, 9]  # more than one chunk of testing seeds
     runner = _Recording(cfg, seeds=seeds)
     runner.run()
@@ -138,7 +138,7 @@ def test_change_tests_equal_one_test_change_test():
 def test_a_seed_does_not_depend_on_its_batch_mates():
     # the paper's N = 100 (a batch of one seed once took another GEMM path: rounding differences
     # that learning amplifies into different returns after ~10 iterations)
-    cfg = TrainerConfig(num_envs=100, horizon=40, progress_bar=False, num_resamples=200, iterations=14,
+    cfg = NSDConfig(num_envs=100, horizon=40, progress_bar=False, num_resamples=200, iterations=14,
                         activation=0, window=2, drift_onset=4, drift_slope=1.0)
     three = SeedBatchedRunner(cfg, seeds=[0, 1, 2]).run()
     alone = SeedBatchedRunner(cfg, seeds=[1]).run()
@@ -148,7 +148,7 @@ def test_a_seed_does_not_depend_on_its_batch_mates():
 
 
 def test_an_alarm_resets_only_that_seeds_adam():
-    cfg = TrainerConfig(**SMALL, iterations=12, activation=0, window=2, threshold=1, alpha=0.5, drift_onset=1,
+    cfg = NSDConfig(**SMALL, iterations=12, activation=0, window=2, threshold=1, alpha=0.5, drift_onset=1,
                         drift_slope=2.0)
     runner = SeedBatchedRunner(cfg, seeds=[0, 1, 2, 3])
     results = runner.run()
@@ -162,7 +162,7 @@ def test_an_alarm_resets_only_that_seeds_adam():
 
 
 def test_outcomes_follow_the_papers_definitions():
-    cfg = TrainerConfig(**SMALL, iterations=4, activation=0, window=2, drift_onset=2)
+    cfg = NSDConfig(**SMALL, iterations=4, activation=0, window=2, drift_onset=2)
     for r in SeedBatchedRunner(cfg, seeds=[0, 1]).run():
         first = r.detections[0] if r.detections else None
         assert r.first_detection == first
@@ -177,16 +177,16 @@ def test_outcomes_follow_the_papers_definitions():
 @pytest.mark.parametrize("bad", [dict(seeds=[]), dict(seeds=[1, 1]), dict(seeds=[-1])])
 def test_bad_seeds(bad):
     with pytest.raises(ValueError):
-        SeedBatchedRunner(TrainerConfig(**SMALL), **bad)
+        SeedBatchedRunner(NSDConfig(**SMALL), **bad)
 
 
 def test_rejects_checkpoints():
     with pytest.raises(ValueError, match="checkpoint"):
-        SeedBatchedRunner(TrainerConfig(**SMALL, checkpoint_path="/tmp/x.pt"), seeds=[0])
+        SeedBatchedRunner(NSDConfig(**SMALL, checkpoint_path="/tmp/x.pt"), seeds=[0])
 
 
 def test_mountain_car_terminations_are_masked():
-    cfg = TrainerConfig(env="mountain_car", num_envs=4, horizon=300, iterations=1, progress_bar=False)
+    cfg = NSDConfig(env="mountain_car", num_envs=4, horizon=300, iterations=1, progress_bar=False)
     runner = SeedBatchedRunner(cfg, seeds=[0])
     batch = runner.collect()
     mask, done = batch["mask"], batch["done"]
@@ -200,5 +200,5 @@ def test_mountain_car_terminations_are_masked():
 def test_construction_leaves_the_global_rng_alone():
     torch.manual_seed(123)
     before = torch.get_rng_state()
-    SeedBatchedRunner(TrainerConfig(**SMALL), seeds=[0, 1])
+    SeedBatchedRunner(NSDConfig(**SMALL), seeds=[0, 1])
     assert torch.equal(torch.get_rng_state(), before)

@@ -26,22 +26,22 @@ from .._validation import (
     check_probability,
     check_seed,
 )
-from ..collectors import BatchedRolloutCollector
-from ..envs import ClampedRamp, DriftClockHook, DriftTransform, MountainCarEnv, PendulumEnv
+from ..collectors import TensorRolloutCollector
+from ..envs import ClampedRamp, DriftClockHook, DriftTransform, VectorMountainCarEnv, VectorPendulumEnv
 from ..envs.schedules import _check_finite_real
 from ..objectives import GPOMDPLoss
-from .detector import NonStationarityDetector
-from .recorder import IterationRecorder
-from .rng import RNGStateHook
+from ..hooks.detector import NonStationarityDetector
+from ..hooks.recorder import IterationRecorder
+from ..hooks.rng import RNGStateHook
 
-__all__ = ["TrainerConfig", "make_env", "make_policy", "make_detector", "make_trainer", "attach_nsd"]
+__all__ = ["NSDConfig", "make_env", "make_policy", "make_detector", "make_nsd_trainer", "attach_nsd"]
 
 # observation component perturbed by the paper's drift: θ̇ for Pendulum, ẋ for Mountain Car
 DRIFT_INDEX = {"pendulum": 2, "mountain_car": 1}
 
 
 @dataclass
-class TrainerConfig:
+class NSDConfig:
     """Every knob of one PG-NSD-RL (or vanilla G(PO)MDP) run.
 
     Attributes:
@@ -70,7 +70,7 @@ class TrainerConfig:
         hidden: hidden layer sizes.
         init_scale: initial standard deviation of the Gaussian policy.
         progress_bar: show the Trainer's tqdm bar.
-        num_threads: ``torch.set_num_threads`` applied by :func:`make_trainer` (``None``: leave
+        num_threads: ``torch.set_num_threads`` applied by :func:`make_nsd_trainer` (``None``: leave
             it). The tensors of one step are tiny ([100, 32]); with 2 intra-op threads on a
             busy 2-core machine a single ``tanh`` was measured at 568 µs against 5 µs with one
             thread, so one thread per run is the default (parallel sweeps use one process per core).
@@ -78,7 +78,7 @@ class TrainerConfig:
             trainer (policy, Adam, collector, detector, drift clock, recorder) here; resume
             with ``trainer.load_from_file(path)``.
         checkpoint_every: save every this many iterations (and at the end).
-        fast_collector: collect with :class:`~torchrl_nsd.collectors.BatchedRolloutCollector`
+        fast_collector: collect with :class:`~torchrl_nsd.collectors.TensorRolloutCollector`
             (whole-horizon tensor rollouts: the same batches as torchrl's ``Collector``, ~5x
             faster) when it supports the env and policy; ``False``: torchrl's ``Collector``.
         extra_hooks: further hooks (objects with ``register(trainer)``) appended after NSD-RL's.
@@ -134,11 +134,11 @@ class TrainerConfig:
         return self.num_envs * self.horizon
 
 
-def _check_config_fields(cfg: TrainerConfig) -> None:
-    """The checks of :class:`TrainerConfig` beyond sizes and learning rates (ValueError).
+def _check_config_fields(cfg: NSDConfig) -> None:
+    """The checks of :class:`NSDConfig` beyond sizes and learning rates (ValueError).
 
     ``gamma`` and ``betas`` are checked by :class:`GPOMDPLoss` and :class:`torch.optim.Adam`
-    when :func:`make_trainer` builds them.
+    when :func:`make_nsd_trainer` builds them.
     """
     check_positive_int("window", cfg.window, minimum=2)
     check_probability("alpha", cfg.alpha)
@@ -169,9 +169,9 @@ def _check_config_fields(cfg: TrainerConfig) -> None:
         raise ValueError(f"extra_hooks must be a list of hooks with a register(trainer) method, got {cfg.extra_hooks!r}")
 
 
-def make_env(cfg: TrainerConfig) -> EnvBase:
+def make_env(cfg: NSDConfig) -> EnvBase:
     """The batched task of ``cfg`` with the drift transform (Eq. 28–29) when enabled."""
-    cls = PendulumEnv if cfg.env == "pendulum" else MountainCarEnv
+    cls = VectorPendulumEnv if cfg.env == "pendulum" else VectorMountainCarEnv
     base = cls(num_envs=cfg.num_envs, max_steps=cfg.horizon, seed=cfg.seed)
     # both tasks observe their velocity in the paper's units: e applies as it is
     slope = cfg.drift_slope if cfg.drift else 0.0
@@ -183,9 +183,9 @@ def make_policy(env: EnvBase, hidden=(32, 32), init_scale: float = 1.0) -> Proba
     """A 32-32 tanh network: Gaussian (state-independent scale) or categorical policy.
 
     Examples:
-        >>> from torchrl_nsd.envs import PendulumEnv
-        >>> actor = make_policy(PendulumEnv(num_envs=4))
-        >>> actor(PendulumEnv(num_envs=4).reset())["action"].shape
+        >>> from torchrl_nsd.envs import VectorPendulumEnv
+        >>> actor = make_policy(VectorPendulumEnv(num_envs=4))
+        >>> actor(VectorPendulumEnv(num_envs=4).reset())["action"].shape
         torch.Size([4, 1])
     """
     obs_dim = env.observation_spec["observation"].shape[-1]
@@ -207,7 +207,7 @@ def make_policy(env: EnvBase, hidden=(32, 32), init_scale: float = 1.0) -> Proba
     )
 
 
-def make_detector(policy, cfg: TrainerConfig, optimizer: torch.optim.Optimizer | None = None) -> NonStationarityDetector:
+def make_detector(policy, cfg: NSDConfig, optimizer: torch.optim.Optimizer | None = None) -> NonStationarityDetector:
     """The :class:`NonStationarityDetector` of ``cfg`` (K, α, k, B, ī, learning rates, seed).
 
     ``optimizer``: the Adam it resets (default: the trainer's, at ``register``).
@@ -227,12 +227,12 @@ def make_detector(policy, cfg: TrainerConfig, optimizer: torch.optim.Optimizer |
     )
 
 
-def attach_nsd(trainer: Trainer, policy, env: EnvBase, cfg: TrainerConfig) -> dict:
+def attach_nsd(trainer: Trainer, policy, env: EnvBase, cfg: NSDConfig) -> dict:
     """Append the NSD-RL hooks to an existing ``trainer`` (the path a TorchRL user takes).
 
     Registers, in this order: the detector (``pre_steps_log``), the iteration recorder
     (``pre_steps_log``), the drift clock (``post_steps``) and the RNG state
-    (:class:`~torchrl_nsd.trainers.rng.RNGStateHook`, checkpointed only, so that a run
+    (:class:`~torchrl_nsd.hooks.rng.RNGStateHook`, checkpointed only, so that a run
     resumed from a checkpoint continues exactly). Returns them by name.
     """
     hooks = {}
@@ -292,24 +292,24 @@ class _BaselineLR:
         self.iteration = sd["iteration"]
 
 
-def make_trainer(cfg: TrainerConfig | None = None, **overrides) -> tuple[Trainer, dict]:
+def make_nsd_trainer(cfg: NSDConfig | None = None, **overrides) -> tuple[Trainer, dict]:
     """Build a plain TorchRL :class:`~torchrl.trainers.Trainer` running PG-NSD-RL.
 
     Args:
         cfg: the configuration (default: the paper's Pendulum setting).
-        **overrides: fields of :class:`TrainerConfig` to change.
+        **overrides: fields of :class:`NSDConfig` to change.
 
     Returns:
         ``(trainer, hooks)`` where ``hooks`` maps ``"detector"``, ``"recorder"``,
         ``"drift_clock"`` and ``"rng_state"`` to the registered hooks (and ``"policy"``).
 
     Examples:
-        >>> trainer, hooks = make_trainer(iterations=2, num_envs=4, horizon=10, progress_bar=False)
+        >>> trainer, hooks = make_nsd_trainer(iterations=2, num_envs=4, horizon=10, progress_bar=False)
         >>> trainer.train()
         >>> len(hooks["recorder"].rows)
         2
     """
-    cfg = TrainerConfig(**overrides) if cfg is None else cfg
+    cfg = NSDConfig(**overrides) if cfg is None else cfg
     if cfg.num_threads is not None:
         torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)
@@ -320,8 +320,8 @@ def make_trainer(cfg: TrainerConfig | None = None, **overrides) -> tuple[Trainer
         total_frames=cfg.frames_per_batch * cfg.iterations,
         reset_at_each_iter=True,  # every row of a batch is a trajectory starting at t = 0
     )
-    if cfg.fast_collector and BatchedRolloutCollector.supports(env, policy):
-        collector = BatchedRolloutCollector(env, policy, **collector_kwargs)
+    if cfg.fast_collector and TensorRolloutCollector.supports(env, policy):
+        collector = TensorRolloutCollector(env, policy, **collector_kwargs)
     else:
         collector = Collector(env, policy, auto_register_policy_transforms=False, **collector_kwargs)
     loss = GPOMDPLoss(policy, gamma=cfg.gamma)

@@ -3,21 +3,21 @@
 The paper's evidence is 50 seeds per configuration (Section 6). Run one after another, each
 seed's iteration is a few hundred tiny tensor operations ([100, 32] matrices), dominated by
 per-call overhead. :class:`SeedBatchedRunner` trains ``S`` seeds of one
-:class:`~torchrl_nsd.trainers.TrainerConfig` at once:
+:class:`~torchrl_nsd.NSDConfig` at once:
 
 * **env**: the ``S × N`` trajectories step together through the env's own pure-tensor
-  ``dynamics`` (:class:`~torchrl_nsd.envs.pendulum.BatchedControlEnv`), with the drift of the
+  ``dynamics`` (:class:`~torchrl_nsd.envs.pendulum.VectorControlEnv`), with the drift of the
   config's own :class:`~torchrl_nsd.envs.DriftTransform` (Eq. 28–29) at the iteration clock;
   the initial states of seed ``s`` come from seed ``s``'s env generator.
-* **policy**: the actor of :func:`~torchrl_nsd.trainers.make_policy` (32-32 tanh MLP,
+* **policy**: the actor of :func:`~torchrl_nsd.make_policy` (32-32 tanh MLP,
   state-independent scale), one parameter set per seed, evaluated with
   :func:`torch.func.vmap` over the stacked parameters (:func:`torch.func.functional_call`).
-  Seed ``s`` starts from the parameters the one-run :func:`make_trainer` builds for it.
+  Seed ``s`` starts from the parameters the one-run :func:`make_nsd_trainer` builds for it.
 * **learning**: G(PO)MDP (Eq. 2, :func:`~torchrl_nsd.objectives.gpomdp_weights`, the
   loss :class:`~torchrl_nsd.objectives.GPOMDPLoss` computes) and one
   :class:`torch.optim.Adam` per seed, so each seed has its own moments, step count and
   learning rate, and an alarm resets only that seed's Adam.
-* **detection**: one :class:`~torchrl_nsd.trainers.NonStationarityDetector` per seed runs
+* **detection**: one :class:`~torchrl_nsd.NonStationarityDetector` per seed runs
   Algorithm 1's schedule (:meth:`~NonStationarityDetector.begin_iteration` /
   :meth:`~NonStationarityDetector.end_iteration`: arming, windows, CUSUM, Adam reset,
   re-arming); the change tests of all seeds testing at an iteration are one call of
@@ -33,8 +33,8 @@ seed instead of one per step. Supported: the paper's continuous tasks (``"pendul
 ``"mountain_car"``) with a Gaussian policy.
 
 Examples:
-    >>> from torchrl_nsd.trainers import TrainerConfig
-    >>> cfg = TrainerConfig(iterations=3, num_envs=4, horizon=10, drift_onset=1, activation=0,
+    >>> from torchrl_nsd import NSDConfig
+    >>> cfg = NSDConfig(iterations=3, num_envs=4, horizon=10, drift_onset=1, activation=0,
     ...                     window=2, num_resamples=50, progress_bar=False)
     >>> results = SeedBatchedRunner(cfg, seeds=[0, 1, 2]).run()
     >>> [len(r.returns) for r in results], [r.config["seed"] for r in results]
@@ -56,11 +56,12 @@ from torchrl.modules import MLP, IndependentNormal
 
 from .._trajectories import first_episode_mask
 from .._validation import check_seed
-from ..collectors.batched_rollout import _BatchDrift, _split_env
-from ..detection.batch_test import change_test_from_distributions
+from ..collectors.tensor_rollout import _BatchDrift, _split_env
+from ..detection.batch_comparison import change_test_from_distributions
 from ..objectives.gpomdp import gpomdp_weights
-from .detector import NonStationarityDetector
-from .factory import TrainerConfig, _BaselineLR, make_detector, make_env, make_policy
+from ..hooks.detector import NonStationarityDetector
+from .result import RunResult
+from .trainer import NSDConfig, _BaselineLR, make_detector, make_env, make_policy
 
 __all__ = ["SeedBatchedRunner"]
 
@@ -109,19 +110,19 @@ class SeedBatchedRunner:
             Gaussian.
     """
 
-    def __init__(self, cfg: TrainerConfig, seeds: Sequence[int], *, progress: bool = False):
-        if not isinstance(cfg, TrainerConfig):
-            raise ValueError(f"cfg must be a TrainerConfig, got {type(cfg).__name__}")
+    def __init__(self, cfg: NSDConfig, seeds: Sequence[int], *, progress: bool = False):
+        if not isinstance(cfg, NSDConfig):
+            raise ValueError(f"cfg must be a NSDConfig, got {type(cfg).__name__}")
         seeds = [check_seed("seed", s) for s in seeds]
         if not seeds or len(set(seeds)) != len(seeds):
             raise ValueError(f"seeds must be a non-empty list of distinct seeds, got {seeds!r}")
         if cfg.checkpoint_path is not None or cfg.extra_hooks:
-            raise ValueError("SeedBatchedRunner does not take checkpoint_path or extra_hooks; use make_trainer")
+            raise ValueError("SeedBatchedRunner does not take checkpoint_path or extra_hooks; use make_nsd_trainer")
         self.cfg, self.seeds, self.progress = cfg, seeds, bool(progress)
         self.configs = [dataclasses.replace(cfg, seed=s, progress_bar=False) for s in seeds]
         self.envs, self.policies, self.optimizers, self.noise = [], [], [], []
         with torch.random.fork_rng(devices=[]):  # the caller's global RNG is left as it was
-            for c in self.configs:  # the construction order of make_trainer, seed by seed
+            for c in self.configs:  # the construction order of make_nsd_trainer, seed by seed
                 torch.manual_seed(c.seed)
                 env = make_env(c)
                 policy = make_policy(env, c.hidden, c.init_scale)
@@ -312,10 +313,8 @@ class SeedBatchedRunner:
         self.iteration += 1
 
     def run(self) -> list:
-        """Train ``cfg.iterations`` iterations; one :class:`~torchrl_nsd.experiments.detection.RunResult` per seed."""
+        """Train ``cfg.iterations`` iterations; one :class:`~torchrl_nsd.experiments.single_run.RunResult` per seed."""
         from tqdm.auto import tqdm
-
-        from ..experiments.detection import RunResult
 
         if self.cfg.num_threads is not None:
             torch.set_num_threads(self.cfg.num_threads)

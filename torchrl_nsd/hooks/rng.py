@@ -5,7 +5,7 @@ the collector's counters and every registered hook, but not the random number ge
 that drive the rest of a PG-NSD-RL run:
 
 * torch's global generator, from which the policy samples its actions;
-* the :class:`torch.Generator` of each env (``PendulumEnv.rng`` draws the initial states).
+* the :class:`torch.Generator` of each env (``VectorPendulumEnv.rng`` draws the initial states).
 
 (The detector's bootstrap generator is in its own ``state_dict`` and the drift clock is in
 :class:`~torchrl_nsd.envs.DriftClockHook`'s.) Without them a resumed run starts the second
@@ -34,8 +34,8 @@ def find_generators(env) -> dict[str, torch.Generator]:
 
     Examples:
         >>> from torchrl.envs import TransformedEnv
-        >>> from torchrl_nsd.envs import DriftTransform, PendulumEnv, Step
-        >>> env = TransformedEnv(PendulumEnv(num_envs=2, seed=0), DriftTransform(Step(1, 1.0), index=2))
+        >>> from torchrl_nsd.envs import DriftTransform, VectorPendulumEnv, Step
+        >>> env = TransformedEnv(VectorPendulumEnv(num_envs=2, seed=0), DriftTransform(Step(1, 1.0), index=2))
         >>> sorted(find_generators(env))
         ['base_env.rng']
     """
@@ -68,7 +68,7 @@ class RNGStateHook(TrainerHookBase):
     taken when the trainer saves a checkpoint, and :meth:`load_state_dict` runs in
     ``trainer.load_from_file(path)``, so the resumed run draws the same actions and the
     same initial states as the run that was interrupted. :func:`~torchrl_nsd.attach_nsd`
-    (and therefore :func:`~torchrl_nsd.make_trainer`) registers one.
+    (and therefore :func:`~torchrl_nsd.make_nsd_trainer`) registers one.
 
     Args:
         env: the collector's env; its generators are found by :func:`find_generators`.
@@ -78,8 +78,8 @@ class RNGStateHook(TrainerHookBase):
 
     Examples:
         >>> import torch
-        >>> from torchrl_nsd.envs import PendulumEnv
-        >>> hook = RNGStateHook(PendulumEnv(num_envs=2, seed=0))
+        >>> from torchrl_nsd.envs import VectorPendulumEnv
+        >>> hook = RNGStateHook(VectorPendulumEnv(num_envs=2, seed=0))
         >>> sd = hook.state_dict()
         >>> a = torch.rand(2)
         >>> hook.load_state_dict(sd)
@@ -108,7 +108,7 @@ class RNGStateHook(TrainerHookBase):
     @property
     def generators(self) -> dict[str, torch.Generator]:
         """The generators checkpointed now (the env's are looked up at each call:
-        ``env.set_seed`` replaces ``PendulumEnv.rng`` by a new generator)."""
+        ``env.set_seed`` replaces ``VectorPendulumEnv.rng`` by a new generator)."""
         found = find_generators(self.env) if self.env is not None else {}
         for name, gen in self.extra_generators.items():
             if name in found:

@@ -22,7 +22,7 @@ from torchrl.trainers import TrainerHookBase
 
 from .._trajectories import valid_step_mask
 from .._validation import check_key, check_positive_int, check_positive_real, check_probability, check_seed
-from ..detection.batch_test import ChangeTestResult, change_test
+from ..detection.batch_comparison import ChangeTestResult, change_test
 from ..detection.cusum import WindowedCUSUM, threshold_for_arl0
 from ..estimators import PerDecisionISEstimator
 
@@ -99,8 +99,8 @@ class NonStationarityDetector(TrainerHookBase):
         seed: seed of the bootstrap's generator.
 
     Examples:
-        >>> from torchrl_nsd.trainers import make_trainer, TrainerConfig   # doctest: +SKIP
-        >>> trainer = make_trainer(TrainerConfig(iterations=20))           # doctest: +SKIP
+        >>> from torchrl_nsd import make_nsd_trainer, NSDConfig   # doctest: +SKIP
+        >>> trainer = make_nsd_trainer(NSDConfig(iterations=20))           # doctest: +SKIP
         >>> trainer.train()                                                 # doctest: +SKIP
     """
 
@@ -295,7 +295,7 @@ class NonStationarityDetector(TrainerHookBase):
 
         :meth:`__call__` is ``begin_iteration`` → store or test → :meth:`end_iteration`. An
         engine that stores batches and computes the change tests itself (e.g. many seeds at
-        once, :class:`~torchrl_nsd.trainers.vectorized.SeedBatchedRunner`) calls the two
+        once, :class:`~torchrl_nsd.engines.seed_batched.SeedBatchedRunner`) calls the two
         halves around its own test, so that Algorithm 1's schedule (arming, windows, CUSUM,
         Adam reset, re-arming) is this class's in every engine.
 
