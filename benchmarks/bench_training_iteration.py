@@ -52,9 +52,9 @@ def trainer_iterations(fast: bool, iterations: int, window: int) -> dict[str, li
     stamp = _Stamp()
     cfg = NSDConfig(
         num_envs=N, horizon=T, iterations=iterations + 2, activation=0, window=window,
-        progress_bar=False, fast_collector=fast, extra_hooks=[stamp],
+        progress_bar=False, fast_collector=fast,
     )
-    trainer, hooks = make_nsd_trainer(cfg)
+    trainer, hooks = make_nsd_trainer(cfg, hooks=[stamp])
     trainer.train()
     roles = [rec["role"] for rec in hooks["detector"].history]
     out: dict[str, list[float]] = {"store": [], "test": []}

@@ -15,7 +15,7 @@ from torchrl_nsd import (
     make_nsd_trainer,
     threshold_for_arl0,
 )
-from torchrl_nsd.hooks.detector import reset_adam
+from torchrl_nsd.adaptation import reset_optimizer
 
 N, T = 40, 6
 
@@ -74,12 +74,13 @@ class TestConstruction:
         with pytest.raises(ValueError, match="get_dist"):
             NonStationarityDetector(torch.nn.Linear(3, 1))
 
-    def test_optimizer_must_be_adam(self):
+    def test_optimizer_must_rebuild_its_state(self):
         policy = _policy()
-        with pytest.raises(ValueError, match="Adam"):
-            NonStationarityDetector(policy, optimizer=torch.optim.SGD(policy.parameters(), lr=0.1))
-        with pytest.raises(ValueError, match="Adam"):
-            reset_adam(torch.optim.SGD(policy.parameters(), lr=0.1))
+        with pytest.raises(ValueError, match="Adagrad.*Adam"):
+            NonStationarityDetector(policy, optimizer=torch.optim.Adagrad(policy.parameters(), lr=0.1))
+        with pytest.raises(ValueError, match="Adagrad"):
+            reset_optimizer(torch.optim.Adagrad(policy.parameters(), lr=0.1))
+        NonStationarityDetector(policy, optimizer=torch.optim.SGD(policy.parameters(), lr=0.1, momentum=0.9))
 
     def test_threshold_from_arl0(self):
         det = NonStationarityDetector(_policy(), target_arl0=5000, alpha=0.05)
@@ -105,7 +106,7 @@ class TestAlgorithm1:
         assert roles == ["idle", "store", "store", "test", "test", "store", "store"]
         assert opt.param_groups[0]["lr"] == 1e-5
         # the store iterations keep a snapshot of (D_i, θ_i); tested ones are released
-        assert sorted(det._buffer) == [5, 6]
+        assert det.schedule.stored_iterations == [5, 6]
 
     def test_detects_a_reward_shift_and_resets_adam(self):
         policy = _policy()
@@ -188,16 +189,16 @@ class TestInTrainer:
         trainer, policy = _hand_trainer(iterations=6)
         det = NonStationarityDetector(policy, window=2, activation=1, num_resamples=100)
         det.register(trainer)
-        assert det.optimizer is trainer.optimizer and det.adapt_lr == 5e-3
+        assert det.optimizer is trainer.optimizer and det.adaptation.adapt_lrs == [[5e-3]]
         trainer.train()
         assert [r["role"] for r in det.history] == ["idle", "store", "store", "test", "test", "store"]
         assert "nsd_m" in trainer._log_dict and "nsd_pvalue" in trainer._log_dict
         assert trainer._modules["nsd_detector"] is det
 
-    def test_register_rejects_non_adam(self):
+    def test_register_rejects_an_optimizer_without_lazy_state(self):
         trainer, policy = _hand_trainer()
-        trainer.optimizer = torch.optim.SGD(policy.parameters(), lr=0.1)
-        with pytest.raises(ValueError, match="Adam"):
+        trainer.optimizer = torch.optim.Adagrad(policy.parameters(), lr=0.1)
+        with pytest.raises(ValueError, match="Adagrad"):
             NonStationarityDetector(policy).register(trainer)
 
     def test_trainer_checkpoint_round_trip(self, tmp_path):
@@ -212,6 +213,6 @@ class TestInTrainer:
         det, det2 = hooks["detector"], fresh_hooks["detector"]
         assert det2.iteration == det.iteration == 5
         assert det2.history == det.history
-        assert sorted(det2._buffer) == sorted(det._buffer)
+        assert det2.schedule.stored_iterations == det.schedule.stored_iterations
         assert fresh_hooks["drift_clock"].state_dict() == hooks["drift_clock"].state_dict()
         assert len(fresh_hooks["recorder"].rows) == 5

@@ -171,7 +171,7 @@ def _uninterrupted(fast):
 
 def _interrupted(tmp_path, fast, stop_after):
     path = str(tmp_path / "ckpt")
-    trainer, hooks = make_nsd_trainer(fast_collector=fast, checkpoint_path=path, extra_hooks=[_StopAfter(stop_after)], **RESUME)
+    trainer, hooks = make_nsd_trainer(hooks=[_StopAfter(stop_after)], fast_collector=fast, checkpoint_path=path, **RESUME)
     trainer.train()
     assert hooks["detector"].iteration == stop_after  # really stopped in the middle
     del trainer, hooks

@@ -117,7 +117,7 @@ def test_change_tests_equal_one_test_change_test():
     runner.run()
     k = cfg.window
     for j, seed in enumerate(seeds):
-        det = runner.detectors[j]
+        det = runner.schedules[j]
         gen = torch.Generator().manual_seed(seed)
         tests = [r for r in det.history if r["role"] == "test"]
         assert tests, "the schedule must contain tests"
@@ -128,7 +128,7 @@ def test_change_tests_equal_one_test_change_test():
                 runner.policies[j], _seed_td(new, j),
                 TensorDict.from_module(_policy_with(runner, j, new["params"])).data,
                 _seed_td(old, j), TensorDict.from_module(_policy_with(runner, j, old["params"])).data,
-                estimator=det.estimator, alpha=cfg.alpha, num_resamples=cfg.num_resamples, generator=gen,
+                estimator=runner.estimator, alpha=cfg.alpha, num_resamples=cfg.num_resamples, generator=gen,
             )
             assert rec["pvalue"] == pytest.approx(ref.pvalue, abs=1e-12)
             assert rec["statistic"] == pytest.approx(ref.statistic, rel=1e-4, abs=1e-6)
@@ -153,12 +153,33 @@ def test_an_alarm_resets_only_that_seeds_adam():
     runner = SeedBatchedRunner(cfg, seeds=[0, 1, 2, 3])
     results = runner.run()
     assert any(r.detections for r in results)
-    for r, opt, det in zip(results, runner.optimizers, runner.detectors):
+    for r, opt, det in zip(results, runner.optimizers, runner.schedules):
         step = int(next(iter(opt.state.values()))["step"])
         last = r.detections[-1] if r.detections else None
         assert step == (cfg.iterations if last is None else cfg.iterations - last)
         lr = opt.param_groups[0]["lr"]
         assert lr == (cfg.regime_lr if det.cusum.active else cfg.lr)
+
+
+def test_no_seed_keeps_stored_batches_after_an_alarm():
+    # the engine keeps no buffer of its own: the per-seed schedule holds (D_i, θ_i) and drops
+    # them on an alarm (before the shared core, 39 of 42 alarming seeds kept 4-9 stale batches)
+    cfg = NSDConfig(**SMALL, iterations=16, activation=0, window=3, threshold=1, alpha=0.5, drift_onset=2,
+                    drift_slope=2.0, rearm_after=6)
+    runner = SeedBatchedRunner(cfg, seeds=[0, 1, 2, 3])
+    assert not hasattr(runner, "_stored")
+    alarms_seen = 0
+    for i in range(cfg.iterations):
+        before = [len(s.detections) for s in runner.schedules]
+        runner.step()
+        for j, sched in enumerate(runner.schedules):
+            if len(sched.detections) > before[j]:  # an alarm at this iteration
+                alarms_seen += 1
+                assert sched.num_stored == 0
+            if not sched.armed:
+                assert sched.num_stored == 0
+            assert sched.num_stored <= cfg.window
+    assert alarms_seen >= 2
 
 
 def test_outcomes_follow_the_papers_definitions():

@@ -112,10 +112,6 @@ class TestConfigHash:
         monkeypatch.setattr(sweep, "RESULT_FORMAT_VERSION", sweep.RESULT_FORMAT_VERSION + 1)
         assert config_hash(NSDConfig()) != before
 
-    def test_extra_hooks_cannot_be_hashed(self):
-        with pytest.raises(ValueError, match="extra_hooks"):
-            config_hash(NSDConfig(extra_hooks=[object()]))
-
 
 class TestAtomicWrite:
     def test_write_replaces_and_leaves_no_temp(self, tmp_path):

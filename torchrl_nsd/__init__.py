@@ -8,7 +8,9 @@ Public names live here; import them from ``torchrl_nsd``:
 """
 from __future__ import annotations
 
+from .adaptation import OptimizerReset, reset_optimizer
 from .detection import (
+    NSDSchedule,
     BootstrapTestResult,
     ChangeTestResult,
     WindowedCUSUM,
@@ -38,7 +40,7 @@ from .envs import (
 from .estimators import PerDecisionISEstimator
 from .objectives import GPOMDPLoss
 from .engines import NSDConfig, SeedBatchedRunner, attach_nsd, make_env, make_nsd_trainer, make_policy
-from .hooks import IterationRecorder, NonStationarityDetector, RNGStateHook, reset_adam
+from .hooks import IterationRecorder, NonStationarityDetector, RNGStateHook
 
 __version__ = "0.1.0"
 
@@ -52,7 +54,9 @@ __all__ = [
     "GPOMDPLoss",
     "IterationRecorder",
     "VectorMountainCarEnv",
+    "NSDSchedule",
     "NonStationarityDetector",
+    "OptimizerReset",
     "VectorPendulumEnv",
     "PerDecisionISEstimator",
     "RNGStateHook",
@@ -76,6 +80,6 @@ __all__ = [
     "make_nsd_trainer",
     "optimal_target_categorical",
     "optimal_target_gaussian",
-    "reset_adam",
+    "reset_optimizer",
     "threshold_for_arl0",
 ]

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["first_episode_mask", "valid_step_mask"]
+__all__ = ["batch_mean_return", "first_episode_mask", "mean_return", "valid_step_mask"]
 
 
 def _squeeze_trailing(x: torch.Tensor, batch_ndim: int) -> torch.Tensor:
@@ -62,3 +62,32 @@ def valid_step_mask(
     if extra is not None:
         mask = mask & _squeeze_trailing(extra, td.batch_dims).to(torch.bool)
     return mask
+
+
+def mean_return(reward: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean undiscounted return of ``[..., N, T]`` trajectories: ``(1/N) Σ_j Σ_t r_{j,t}`` over valid steps.
+
+    Steps where ``mask`` is False (padding, later episodes) count as zero, whatever they hold.
+
+    Examples:
+        >>> mean_return(torch.tensor([[1.0, 2.0], [3.0, float("nan")]]), torch.tensor([[True, True], [True, False]]))
+        tensor(3.)
+    """
+    return torch.where(mask, reward, torch.zeros((), dtype=reward.dtype, device=reward.device)).sum(-1).mean(-1)
+
+
+def batch_mean_return(
+    td: TensorDictBase,
+    reward_key=("next", "reward"),
+    done_key=("next", "done"),
+    mask_key=("collector", "mask"),
+) -> float:
+    """:func:`mean_return` of an ``[N, T]`` batch over each row's first episode; raises on NaN/inf there."""
+    mask = valid_step_mask(td, done_key, mask_key)
+    reward = _squeeze_trailing(td.get(reward_key), td.batch_dims)
+    if not bool(torch.isfinite(reward[mask]).all()):
+        raise ValueError(
+            f"the batch's {reward_key!r} holds NaN or inf values in valid steps (a broken env?); "
+            "NSD-RL needs finite rewards"
+        )
+    return float(mean_return(reward, mask))

@@ -17,8 +17,10 @@ def _bool(s: str) -> bool:
 
 
 def _add_detect(sub):
+    from .envs.tasks import TASKS
+
     p = sub.add_parser("detect", help="one PG-NSD-RL run on a drifting task (the README's demo)")
-    p.add_argument("--env", choices=["pendulum", "mountain_car"], default="pendulum")
+    p.add_argument("--env", choices=sorted(TASKS), default="pendulum")
     p.add_argument("--iterations", type=int, default=500, help="learning iterations I (paper: 500)")
     p.add_argument("--onset", type=int, default=300, help="drift onset i* (paper: 300)")
     p.add_argument("--slope", type=float, default=0.2, help="drift speed e (paper: 0.2)")

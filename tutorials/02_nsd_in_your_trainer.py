@@ -156,7 +156,7 @@ detector.register(trainer)
 DriftClockHook(drift).register(trainer)
 recorder = IterationRecorder(detector=detector)
 recorder.register(trainer)
-print(f"adaptation lr {detector.adapt_lr}, window k = {WINDOW}, threshold K = {K}, alpha = {ALPHA}")
+print(f"adaptation lr {detector.adaptation.adapt_lrs[0][0]}, window k = {WINDOW}, threshold K = {K}, alpha = {ALPHA}")
 print(f"expected tests to a false alarm (ARL0, Eq. 27): {arl0(K, ALPHA):.0f}; "
       f"expected delay with power 0.8: {expected_delay(K, 0.8):.1f} tests")
 

@@ -10,10 +10,13 @@ from __future__ import annotations
 from .batch_comparison import ChangeTestResult, change_test, policy_distribution_params
 from .bootstrap import BootstrapTestResult, bootstrap_mean_test, welch_statistic
 from .cusum import WindowedCUSUM, arl0, expected_delay, threshold_for_arl0
+from .schedule import MIN_EFFECTIVE_SAMPLE_SIZE, NSDSchedule
 from .renyi import log_d2_categorical, log_d2_gaussian
 from .target_policy import optimal_target_categorical, optimal_target_gaussian
 
 __all__ = [
+    "MIN_EFFECTIVE_SAMPLE_SIZE",
+    "NSDSchedule",
     "BootstrapTestResult",
     "ChangeTestResult",
     "change_test",

@@ -28,7 +28,7 @@ class RunResult:
         first = detections[0] if detections else None
         outcome, delay = classify_detection(first, cfg.drift_onset, cfg.iterations, cfg.drift)
         return cls(
-            config={k: v for k, v in asdict(cfg).items() if k != "extra_hooks"},
+            config=asdict(cfg),
             returns=list(returns), detections=list(detections), first_detection=first,
             outcome=outcome, delay=delay, seconds=seconds,
         )

@@ -17,10 +17,12 @@ per-call overhead. :class:`SeedBatchedRunner` trains ``S`` seeds of one
   loss :class:`~torchrl_nsd.objectives.GPOMDPLoss` computes) and one
   :class:`torch.optim.Adam` per seed, so each seed has its own moments, step count and
   learning rate, and an alarm resets only that seed's Adam.
-* **detection**: one :class:`~torchrl_nsd.NonStationarityDetector` per seed runs
-  Algorithm 1's schedule (:meth:`~NonStationarityDetector.begin_iteration` /
-  :meth:`~NonStationarityDetector.end_iteration`: arming, windows, CUSUM, Adam reset,
-  re-arming); the change tests of all seeds testing at an iteration are one call of
+* **detection**: one :class:`~torchrl_nsd.detection.NSDSchedule` per seed runs Algorithm 1's
+  schedule (arming, windows, CUSUM, the stored batches, re-arming) and one
+  :class:`~torchrl_nsd.adaptation.OptimizerReset` per seed adapts (regime learning rate, Adam
+  reset) — the objects :class:`~torchrl_nsd.NonStationarityDetector` drives in the TorchRL
+  path, built from the same :func:`~torchrl_nsd.engines.trainer.schedule_kwargs`; the change
+  tests of all seeds testing at an iteration are one call of
   :func:`~torchrl_nsd.detection.change_test_from_distributions`, with the bootstrap of each
   seed drawn from that seed's own generator.
 
@@ -45,7 +47,6 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Sequence
-from types import SimpleNamespace
 
 import torch
 from tensordict import TensorDict
@@ -55,13 +56,16 @@ from torch.func import functional_call, vmap
 from torchrl.modules import MLP, IndependentNormal
 
 from .._trajectories import first_episode_mask
+from .._trajectories import mean_return
 from .._validation import check_seed
+from ..adaptation import OptimizerReset
 from ..collectors.tensor_rollout import _BatchDrift, _split_env
 from ..detection.batch_comparison import change_test_from_distributions
+from ..detection.schedule import NSDSchedule
+from ..estimators import PerDecisionISEstimator
 from ..objectives.gpomdp import gpomdp_weights
-from ..hooks.detector import NonStationarityDetector
 from .result import RunResult
-from .trainer import NSDConfig, _BaselineLR, make_detector, make_env, make_policy
+from .trainer import NSDConfig, baseline_lr_scheduler, make_env, make_policy, schedule_kwargs
 
 __all__ = ["SeedBatchedRunner"]
 
@@ -116,8 +120,8 @@ class SeedBatchedRunner:
         seeds = [check_seed("seed", s) for s in seeds]
         if not seeds or len(set(seeds)) != len(seeds):
             raise ValueError(f"seeds must be a non-empty list of distinct seeds, got {seeds!r}")
-        if cfg.checkpoint_path is not None or cfg.extra_hooks:
-            raise ValueError("SeedBatchedRunner does not take checkpoint_path or extra_hooks; use make_nsd_trainer")
+        if cfg.checkpoint_path is not None:
+            raise ValueError("SeedBatchedRunner does not take checkpoint_path; use make_nsd_trainer")
         self.cfg, self.seeds, self.progress = cfg, seeds, bool(progress)
         self.configs = [dataclasses.replace(cfg, seed=s, progress_bar=False) for s in seeds]
         self.envs, self.policies, self.optimizers, self.noise = [], [], [], []
@@ -142,18 +146,25 @@ class SeedBatchedRunner:
         )
         if actor.module[-1].distribution_class is not IndependentNormal:
             raise ValueError("SeedBatchedRunner supports Gaussian (IndependentNormal) policies only")
-        self.detectors: list[NonStationarityDetector | None] = []
-        self.lr_schedules: list[_BaselineLR | None] = []
+        # Algorithm 1 per seed: the schedule (it holds the stored batches), the adaptation of
+        # this seed's Adam and the seed's bootstrap stream, as NonStationarityDetector has them
+        self.schedules: list[NSDSchedule | None] = []
+        self.adaptations: list[OptimizerReset | None] = []
+        self.generators: list[torch.Generator | None] = []
+        self.lr_schedulers: list = []
+        self.estimator = PerDecisionISEstimator()
         for c, policy, opt in zip(self.configs, self.policies, self.optimizers):
-            det, sched = None, None
-            if c.detector:  # the detector of attach_nsd, with this seed's Adam
-                det = make_detector(policy, c, optimizer=opt)
+            sched = adapt = gen = lr_sched = None
+            if c.detector:
+                adapt = OptimizerReset(opt, regime_lr=c.regime_lr, params=policy.parameters())
+                sched = NSDSchedule(**schedule_kwargs(c), on_arm=[adapt.on_arm], on_alarm=[adapt.on_alarm])
+                gen = torch.Generator().manual_seed(int(c.seed))
             elif c.baseline_regime_lr:
-                sched = _BaselineLR(c.activation, c.regime_lr)
-                sched.trainer = SimpleNamespace(optimizer=opt)
-            self.detectors.append(det)
-            self.lr_schedules.append(sched)
-        self._stored: list[dict] = [{} for _ in seeds]  # per seed: iteration -> stored batch
+                lr_sched = baseline_lr_scheduler(opt, c)
+            self.schedules.append(sched)
+            self.adaptations.append(adapt)
+            self.generators.append(gen)
+            self.lr_schedulers.append(lr_sched)
         self.returns: list[list[float]] = [[] for _ in seeds]
         self.iteration = 0
 
@@ -215,7 +226,7 @@ class SeedBatchedRunner:
 
     # -------------------------------------------------------------- detection
     def _as_tensordict(self, b: dict, seeds_idx: list[int]) -> TensorDict:
-        est = next(d for d in self.detectors if d is not None).estimator
+        est = self.estimator
         q, (n, horizon) = len(seeds_idx), b["reward"].shape[-2:]
         idx = torch.as_tensor(seeds_idx)
         td = TensorDict(batch_size=[q, n, horizon])
@@ -227,16 +238,16 @@ class SeedBatchedRunner:
 
     def _detect(self, batch: dict, params: dict, returns: torch.Tensor) -> None:
         records, testing = {}, []
-        for j, det in enumerate(self.detectors):
-            if det is None:
+        for j, sched in enumerate(self.schedules):
+            if sched is None:
                 continue
-            records[j] = det.begin_iteration(float(returns[j]))
+            records[j] = sched.begin_iteration(float(returns[j]))
             role = records[j]["role"]
-            if role == "store":  # line 6
-                self._stored[j][self.iteration] = (
+            if role == "store":  # line 6: the schedule keeps seed j's batch and parameters
+                sched.store((
                     {k: batch[k][j : j + 1] for k in ("observation", "action", "log_prob", "reward", "done", "loc", "scale")},
                     {k: v[j : j + 1].detach().clone() for k, v in params.items()},
-                )
+                ))
             elif role == "test":
                 testing.append(j)
         results = {}
@@ -246,11 +257,11 @@ class SeedBatchedRunner:
             chunk = testing[start : start + _TEST_CHUNK]
             results.update(zip(chunk, self._change_tests(batch, params, chunk)))
         for j, record in records.items():
-            self.detectors[j].end_iteration(record, results.get(j))
+            self.schedules[j].end_iteration(record, results.get(j))
 
     def _change_tests(self, batch: dict, params: dict, testing: list[int]) -> list:
         """Te (Eq. 10) of each seed in ``testing`` between its batch and its stored D_{i−k}."""
-        refs = [self._stored[j].pop(self.detectors[j].cusum.reference_iteration(self.iteration)) for j in testing]
+        refs = [self.schedules[j].reference() for j in testing]
         old = {k: torch.cat([r[0][k] for r in refs]) for k in refs[0][0]}
         old_params = {k: torch.cat([r[1][k] for r in refs]) for k in refs[0][1]}
         idx = torch.as_tensor(testing)
@@ -258,12 +269,12 @@ class SeedBatchedRunner:
         with torch.no_grad():
             on_new = ((batch["loc"][idx], batch["scale"][idx]), self._dist_params(old_params, batch["observation"][idx]))
             on_old = (self._dist_params(new_params, old["observation"]), (old["loc"], old["scale"]))
-        det0 = self.detectors[testing[0]]
+        cfg = self.cfg
         res = change_test_from_distributions(
             "gaussian", on_new, on_old, self._as_tensordict(batch, testing),
-            self._as_tensordict(old, list(range(len(testing)))), estimator=det0.estimator,
-            alpha=det0.alpha, num_resamples=det0.num_resamples,
-            generator=[self.detectors[j].generator for j in testing],
+            self._as_tensordict(old, list(range(len(testing)))), estimator=self.estimator,
+            alpha=cfg.alpha, num_resamples=cfg.num_resamples,
+            generator=[self.generators[j] for j in testing],
         )
         return [res[q] for q in range(len(testing))]
 
@@ -281,7 +292,7 @@ class SeedBatchedRunner:
         log_prob = IndependentNormal(loc, scale).log_prob(batch["action"])  # [S, N, T], with graph
         batch.update(params=params, log_prob=log_prob.detach(), loc=loc.detach(), scale=scale.detach())
         batch["_log_prob_graph"] = log_prob
-        batch["returns"] = torch.where(mask, reward, torch.zeros_like(reward)).sum(-1).mean(-1)  # [S]
+        batch["returns"] = mean_return(reward, mask)  # [S]
         return batch
 
     def backward(self, batch: dict) -> None:
@@ -304,12 +315,12 @@ class SeedBatchedRunner:
         for j, r in enumerate(returns.tolist()):
             self.returns[j].append(r)
         self._detect(batch, batch["params"], returns)  # may reset a seed's Adam, set its lr
-        for sched in self.lr_schedules:
-            if sched is not None:
-                sched(None)
         self.backward(batch)  # line 21
         for opt in self.optimizers:
             opt.step()
+        for lr_sched in self.lr_schedulers:
+            if lr_sched is not None:
+                lr_sched.step()
         self.iteration += 1
 
     def run(self) -> list:
@@ -324,6 +335,6 @@ class SeedBatchedRunner:
             self.step()
         seconds = (time.perf_counter() - start) / len(self.seeds)  # each seed's share
         return [
-            RunResult.of(c, self.returns[j], det.detections if det is not None else [], seconds)
-            for j, (c, det) in enumerate(zip(self.configs, self.detectors))
+            RunResult.of(c, self.returns[j], sched.detections if sched is not None else [], seconds)
+            for j, (c, sched) in enumerate(zip(self.configs, self.schedules))
         ]

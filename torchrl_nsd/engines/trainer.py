@@ -7,7 +7,7 @@ regime learning rate 1e-5, K = 3, α = 0.05, k = 10, drift ν of Eq. 29 on θ̇.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule
@@ -15,8 +15,9 @@ from torch import nn
 from torchrl.checkpoint import Checkpoint
 from torchrl.collectors import Collector
 from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.record.loggers import Logger
 from torchrl.modules import MLP, IndependentNormal, OneHotCategorical, ProbabilisticActor
-from torchrl.trainers import DefaultOptimizationStepper, Trainer
+from torchrl.trainers import DefaultOptimizationStepper, LRSchedulerHook, Trainer
 
 from .._validation import (
     check_bool,
@@ -27,17 +28,18 @@ from .._validation import (
     check_seed,
 )
 from ..collectors import TensorRolloutCollector
-from ..envs import ClampedRamp, DriftClockHook, DriftTransform, VectorMountainCarEnv, VectorPendulumEnv
+from ..envs import TASKS, ClampedRamp, DriftClockHook, DriftTransform
 from ..envs.schedules import _check_finite_real
 from ..objectives import GPOMDPLoss
 from ..hooks.detector import NonStationarityDetector
 from ..hooks.recorder import IterationRecorder
 from ..hooks.rng import RNGStateHook
 
-__all__ = ["NSDConfig", "make_env", "make_policy", "make_detector", "make_nsd_trainer", "attach_nsd"]
+__all__ = [
+    "NSDConfig", "attach_nsd", "baseline_lr_scheduler", "make_detector", "make_env", "make_nsd_trainer", "make_policy",
+    "schedule_kwargs",
+]
 
-# observation component perturbed by the paper's drift: θ̇ for Pendulum, ẋ for Mountain Car
-DRIFT_INDEX = {"pendulum": 2, "mountain_car": 1}
 
 
 @dataclass
@@ -81,7 +83,6 @@ class NSDConfig:
         fast_collector: collect with :class:`~torchrl_nsd.collectors.TensorRolloutCollector`
             (whole-horizon tensor rollouts: the same batches as torchrl's ``Collector``, ~5x
             faster) when it supports the env and policy; ``False``: torchrl's ``Collector``.
-        extra_hooks: further hooks (objects with ``register(trainer)``) appended after NSD-RL's.
     """
 
     env: str = "pendulum"
@@ -112,14 +113,13 @@ class NSDConfig:
     checkpoint_path: str | None = None
     checkpoint_every: int = 10
     fast_collector: bool = True
-    extra_hooks: list = field(default_factory=list)
 
     def __post_init__(self):
-        check_choice("env", self.env, set(DRIFT_INDEX))
+        check_choice("env", self.env, set(TASKS))
         check_positive_int("num_envs", self.num_envs, minimum=2)
         check_positive_int("iterations", self.iterations)
         if self.horizon is None:
-            self.horizon = 200 if self.env == "pendulum" else 500
+            self.horizon = TASKS[self.env].horizon
         check_positive_int("horizon", self.horizon)
         for name in ("lr", "regime_lr"):  # Adam step sizes; beyond 1 they overflow float32 updates
             if check_positive_real(name, getattr(self, name)) > 1.0:
@@ -163,20 +163,16 @@ def _check_config_fields(cfg: NSDConfig) -> None:
         check_positive_int("num_threads", cfg.num_threads)
     if cfg.checkpoint_path is not None and not isinstance(cfg.checkpoint_path, (str, os.PathLike)):
         raise ValueError(f"checkpoint_path must be a path or None, got {cfg.checkpoint_path!r}")
-    if not isinstance(cfg.extra_hooks, (list, tuple)) or not all(
-        callable(getattr(h, "register", None)) for h in cfg.extra_hooks
-    ):
-        raise ValueError(f"extra_hooks must be a list of hooks with a register(trainer) method, got {cfg.extra_hooks!r}")
 
 
 def make_env(cfg: NSDConfig) -> EnvBase:
     """The batched task of ``cfg`` with the drift transform (Eq. 28–29) when enabled."""
-    cls = VectorPendulumEnv if cfg.env == "pendulum" else VectorMountainCarEnv
-    base = cls(num_envs=cfg.num_envs, max_steps=cfg.horizon, seed=cfg.seed)
+    task = TASKS[cfg.env]
+    base = task.env_class(num_envs=cfg.num_envs, max_steps=cfg.horizon, seed=cfg.seed)
     # both tasks observe their velocity in the paper's units: e applies as it is
     slope = cfg.drift_slope if cfg.drift else 0.0
     schedule = ClampedRamp(onset=cfg.drift_onset, slope=slope, duration=cfg.drift_duration)
-    return TransformedEnv(base, DriftTransform(schedule, in_keys=["observation"], index=DRIFT_INDEX[cfg.env]))
+    return TransformedEnv(base, DriftTransform(schedule, in_keys=["observation"], index=task.drift_index))
 
 
 def make_policy(env: EnvBase, hidden=(32, 32), init_scale: float = 1.0) -> ProbabilisticActor:
@@ -207,54 +203,92 @@ def make_policy(env: EnvBase, hidden=(32, 32), init_scale: float = 1.0) -> Proba
     )
 
 
-def make_detector(policy, cfg: NSDConfig, optimizer: torch.optim.Optimizer | None = None) -> NonStationarityDetector:
-    """The :class:`NonStationarityDetector` of ``cfg`` (K, α, k, B, ī, learning rates, seed).
+def schedule_kwargs(cfg: NSDConfig) -> dict:
+    """The :class:`~torchrl_nsd.detection.NSDSchedule` arguments of ``cfg`` (k, K, ī, re-arming).
 
-    ``optimizer``: the Adam it resets (default: the trainer's, at ``register``).
+    Both engines build Algorithm 1's schedule from this one mapping.
+    """
+    return dict(window=cfg.window, threshold=cfg.threshold, activation=cfg.activation, rearm_after=cfg.rearm_after)
+
+
+def make_detector(policy, cfg: NSDConfig, optimizer: torch.optim.Optimizer | None = None) -> NonStationarityDetector:
+    """The :class:`NonStationarityDetector` of ``cfg`` (K, α, k, B, ī, regime learning rate, seed).
+
+    ``optimizer``: the optimizer it adapts (default: the trainer's, at ``register``). On an
+    alarm the policy's learning rate returns to its value at registration (``cfg.lr`` in
+    :func:`make_nsd_trainer`).
     """
     return NonStationarityDetector(
-        policy,
-        window=cfg.window,
-        alpha=cfg.alpha,
-        threshold=cfg.threshold,
-        num_resamples=cfg.num_resamples,
-        activation=cfg.activation,
-        regime_lr=cfg.regime_lr,
-        adapt_lr=cfg.lr,
-        rearm_after=cfg.rearm_after,
-        seed=cfg.seed,
-        optimizer=optimizer,
+        policy, alpha=cfg.alpha, num_resamples=cfg.num_resamples, regime_lr=cfg.regime_lr,
+        seed=cfg.seed, optimizer=optimizer, **schedule_kwargs(cfg),
     )
 
 
-def attach_nsd(trainer: Trainer, policy, env: EnvBase, cfg: NSDConfig) -> dict:
+def baseline_lr_scheduler(optimizer: torch.optim.Optimizer, cfg: NSDConfig) -> torch.optim.lr_scheduler.LambdaLR:
+    """Vanilla G(PO)MDP with NSD-RL's learning-rate schedule and no detection (``baseline_regime_lr``).
+
+    The learning rate is ``cfg.lr`` for the updates of iterations ``< cfg.activation`` and
+    ``cfg.regime_lr`` from then on; step it once per update.
+    """
+    factor = cfg.regime_lr / cfg.lr
+    activation = cfg.activation
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda i: 1.0 if i < activation else factor)
+
+
+def attach_nsd(
+    trainer: Trainer, policy, env: EnvBase | None = None, cfg: NSDConfig | None = None, *, detector: bool | None = None,
+    **detector_kwargs,
+) -> dict:
     """Append the NSD-RL hooks to an existing ``trainer`` (the path a TorchRL user takes).
 
-    Registers, in this order: the detector (``pre_steps_log``), the iteration recorder
-    (``pre_steps_log``), the drift clock (``post_steps``) and the RNG state
-    (:class:`~torchrl_nsd.hooks.rng.RNGStateHook`, checkpointed only, so that a run
-    resumed from a checkpoint continues exactly). Returns them by name.
+    Args:
+        trainer: a TorchRL ``Trainer`` with an optimizer (or pass ``optimizer=``).
+        policy: the probabilistic actor it trains (``return_log_prob=True``).
+        env: the training env; its :class:`~torchrl_nsd.envs.DriftTransform` (if any) gets
+            its clock hook, and its generator is checkpointed. Any TorchRL env.
+        cfg: take the detector's settings (and ``detector``, ``baseline_regime_lr``) from
+            an :class:`NSDConfig`; default: :class:`NonStationarityDetector`'s defaults.
+        detector: run NSD-RL (default: ``cfg.detector``, or True without ``cfg``).
+        **detector_kwargs: arguments of :class:`NonStationarityDetector` (override ``cfg``).
+
+    On an alarm the policy's learning rate goes back to the value it had when the hooks
+    were attached (the user's own). Registers, in this order: the detector
+    (``pre_steps_log``), the iteration recorder (``pre_steps_log``), the drift clock
+    (``post_steps``), the RNG state (:class:`~torchrl_nsd.hooks.rng.RNGStateHook`,
+    checkpointed only, so that a run resumed from a checkpoint continues exactly). Returns them
+    by name.
+
+    Examples:
+        >>> trainer, hooks = make_nsd_trainer(iterations=2, num_envs=4, horizon=10, progress_bar=False)
+        >>> sorted(hooks)
+        ['detector', 'drift_clock', 'policy', 'recorder', 'rng_state']
     """
     hooks = {}
-    if cfg.detector:
-        det = make_detector(policy, cfg)
+    run_detector = (cfg.detector if cfg is not None else True) if detector is None else bool(detector)
+    if run_detector:
+        if cfg is not None:
+            kw = dict(alpha=cfg.alpha, num_resamples=cfg.num_resamples, regime_lr=cfg.regime_lr, seed=cfg.seed,
+                      **schedule_kwargs(cfg))
+            kw.update(detector_kwargs)
+        else:
+            kw = detector_kwargs
+        det = NonStationarityDetector(policy, **kw)
         det.register(trainer)
         hooks["detector"] = det
-    elif cfg.baseline_regime_lr:
-        hooks["lr_schedule"] = _BaselineLR(cfg.activation, cfg.regime_lr)
+    elif cfg is not None and cfg.baseline_regime_lr:
+        hooks["lr_schedule"] = LRSchedulerHook(baseline_lr_scheduler(trainer.optimizer, cfg))
         hooks["lr_schedule"].register(trainer)
     rec = IterationRecorder(detector=hooks.get("detector"))
     rec.register(trainer)
     hooks["recorder"] = rec
-    drift = _find_drift(env)
+    drift = _find_drift(env) if env is not None else None
     if drift is not None:
         clock = DriftClockHook(drift)
         clock.register(trainer)
         hooks["drift_clock"] = clock
-    hooks["rng_state"] = RNGStateHook(env)
-    hooks["rng_state"].register(trainer)
-    for hook in cfg.extra_hooks:
-        hook.register(trainer)
+    if env is not None:
+        hooks["rng_state"] = RNGStateHook(env)
+        hooks["rng_state"].register(trainer)
     return hooks
 
 
@@ -268,35 +302,18 @@ def _find_drift(env) -> DriftTransform | None:
     return None
 
 
-class _BaselineLR:
-    """Vanilla G(PO)MDP with the regime learning rate from ``activation`` on (no detection)."""
-
-    def __init__(self, activation: int, regime_lr: float):
-        self.activation, self.regime_lr, self.iteration = activation, regime_lr, 0
-
-    def __call__(self, batch):
-        if self.iteration == self.activation:
-            for g in self.trainer.optimizer.param_groups:
-                g["lr"] = self.regime_lr
-        self.iteration += 1
-
-    def register(self, trainer, name="baseline_lr"):
-        self.trainer = trainer
-        trainer.register_op("pre_steps_log", self)
-        trainer.register_module(name, self)
-
-    def state_dict(self):
-        return {"iteration": self.iteration}
-
-    def load_state_dict(self, sd):
-        self.iteration = sd["iteration"]
-
-
-def make_nsd_trainer(cfg: NSDConfig | None = None, **overrides) -> tuple[Trainer, dict]:
+def make_nsd_trainer(
+    cfg: NSDConfig | None = None, *, hooks: list | tuple = (), logger: Logger | None = None, **overrides
+) -> tuple[Trainer, dict]:
     """Build a plain TorchRL :class:`~torchrl.trainers.Trainer` running PG-NSD-RL.
 
     Args:
         cfg: the configuration (default: the paper's Pendulum setting).
+        hooks: further hooks (objects with ``register(trainer)``) appended after NSD-RL's.
+        logger: a TorchRL logger (``CSVLogger``, ``TensorboardLogger``, ``WandbLogger``,
+            ``MLFlowLogger``, e.g. from :func:`torchrl.record.loggers.get_logger`); every
+            iteration's detector record (``nsd_m``, ``nsd_alarm``, ``nsd_pvalue``, ...) and
+            mean return reach it.
         **overrides: fields of :class:`NSDConfig` to change.
 
     Returns:
@@ -310,6 +327,8 @@ def make_nsd_trainer(cfg: NSDConfig | None = None, **overrides) -> tuple[Trainer
         2
     """
     cfg = NSDConfig(**overrides) if cfg is None else cfg
+    if isinstance(hooks, str) or not all(callable(getattr(h, "register", None)) for h in hooks):
+        raise ValueError(f"hooks must be a list of hooks with a register(trainer) method, got {hooks!r}")
     if cfg.num_threads is not None:
         torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)
@@ -335,7 +354,10 @@ def make_nsd_trainer(cfg: NSDConfig | None = None, **overrides) -> tuple[Trainer
         optimizer=optimizer,
         optimization_stepper=DefaultOptimizationStepper(),
         progress_bar=cfg.progress_bar,
-        log_interval=cfg.frames_per_batch,
+        # the Trainer forwards a key to the logger when more than log_interval frames passed
+        # since its last entry: one batch minus one frame logs every iteration
+        log_interval=cfg.frames_per_batch - 1,
+        logger=logger,
         seed=cfg.seed,
         **(
             {
@@ -347,6 +369,8 @@ def make_nsd_trainer(cfg: NSDConfig | None = None, **overrides) -> tuple[Trainer
             else {}
         ),
     )
-    hooks = attach_nsd(trainer, policy, env, cfg)
-    hooks["policy"] = policy
-    return trainer, hooks
+    registered = attach_nsd(trainer, policy, env, cfg)
+    for hook in hooks:
+        hook.register(trainer)
+    registered["policy"] = policy
+    return trainer, registered

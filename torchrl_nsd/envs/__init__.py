@@ -4,6 +4,7 @@ from __future__ import annotations
 from torchrl_nsd.envs.drift import CLOCKS, DriftClockHook, DriftTransform
 from torchrl_nsd.envs.mountain_car import VectorMountainCarEnv
 from torchrl_nsd.envs.pendulum import VectorPendulumEnv
+from torchrl_nsd.envs.tasks import TASKS, Task
 from torchrl_nsd.envs.schedules import (
     ClampedRamp,
     Constant,
@@ -27,4 +28,6 @@ __all__ = [
     "Sinusoid",
     "Step",
     "SumSchedule",
+    "TASKS",
+    "Task",
 ]

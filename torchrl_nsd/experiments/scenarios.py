@@ -7,6 +7,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from ..envs.tasks import TASKS
+
 __all__ = ["Scenario", "PAPER_SCENARIOS", "ALGORITHMS"]
 
 ALGORITHMS = {"nsd_rl": True, "gpomdp": False}
@@ -51,7 +53,7 @@ class Scenario:
 
     @property
     def task(self) -> str:
-        return {"pendulum": "Pendulum-v0", "mountain_car": "Mountain Car"}[self.env]
+        return TASKS[self.env].label
 
 
 # quick mode, a check of the whole pipeline in minutes on 2 cores: ~1/4 of the iterations with

@@ -25,6 +25,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from .._validation import check_choice, check_positive_int
+from ..envs.tasks import TASKS
 from ..engines.trainer import NSDConfig
 from . import _executors
 from .single_run import RunResult
@@ -61,7 +62,7 @@ ENGINES = ("batched", "trainer")
 
 # NSDConfig fields that do not change a run's numbers; every other field (including any
 # field added to NSDConfig later) enters the hash.
-NON_RESULT_FIELDS = frozenset({"progress_bar", "num_threads", "checkpoint_path", "checkpoint_every", "extra_hooks"})
+NON_RESULT_FIELDS = frozenset({"progress_bar", "num_threads", "checkpoint_path", "checkpoint_every"})
 
 def _normalise(value):
     """JSON-ready, with 20 and 20.0 (the same run) spelled the same way."""
@@ -78,24 +79,10 @@ def _normalise(value):
     raise ValueError(f"cannot fingerprint a configuration value of type {type(value).__name__}: {value!r}")
 
 
-def _env_classes() -> dict:
-    from ..envs import VectorMountainCarEnv, VectorPendulumEnv
-
-    return {"pendulum": VectorPendulumEnv, "mountain_car": VectorMountainCarEnv}
-
-
-_ENV_CLASSES = _env_classes()
-
-
 def config_fingerprint(cfg: NSDConfig, engine: str = "trainer") -> dict:
     """Every field of ``cfg`` that affects a run's results, plus the code and format versions
     and, for an engine other than ``"trainer"``, the engine (:data:`ENGINES`).
-
-    Raises:
-        ValueError: ``cfg.extra_hooks`` is not empty (arbitrary hooks cannot be fingerprinted).
     """
-    if cfg.extra_hooks:
-        raise ValueError("a sweep run cannot carry extra_hooks: they would not enter the result hash")
     from .. import __version__
 
     check_choice("engine", engine, set(ENGINES))
@@ -105,7 +92,7 @@ def config_fingerprint(cfg: NSDConfig, engine: str = "trainer") -> dict:
     # that the results stored before them keep their hash
     if engine != "trainer":
         out["engine"] = engine
-    revision = _ENV_CLASSES[cfg.env].revision
+    revision = TASKS[cfg.env].revision
     if revision != 1:
         out["env_revision"] = revision
     return out
@@ -186,7 +173,7 @@ class SweepSpec:
             check_choice("algorithm", name, set(ALGORITHMS))
         known = {f.name for f in dataclasses.fields(NSDConfig)}
         for key in self.overrides:
-            check_choice("override", key, known - {"seed", "detector", "extra_hooks"})
+            check_choice("override", key, known - {"seed", "detector"})
         if isinstance(self.seeds, int):
             check_positive_int("seeds", self.seeds)
         else:

@@ -1,8 +1,8 @@
 """TorchRL trainer hooks: NSD-RL's detector (Algorithm 1), the per-iteration recorder, the RNG checkpoint."""
 from __future__ import annotations
 
-from .detector import NonStationarityDetector, reset_adam
+from .detector import NonStationarityDetector
 from .recorder import IterationRecorder
 from .rng import RNGStateHook
 
-__all__ = ["IterationRecorder", "NonStationarityDetector", "RNGStateHook", "reset_adam"]
+__all__ = ["IterationRecorder", "NonStationarityDetector", "RNGStateHook"]
