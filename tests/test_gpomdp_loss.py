@@ -62,37 +62,65 @@ def _random_batch(n=3, t=4, d=2, seed=0, dtype=torch.float64):
     return obs, action, reward, done
 
 
-def _hand_gpomdp(weight, obs, action, reward, done, gamma, baseline, mask=None):
-    """Eq. 2 with the G(PO)MDP g(tau_j), written with explicit loops and analytic scores."""
-    n, t_max = reward.shape[:2]
+def _hand_valid(done, mask=None):
+    """valid[j, t]: step t of row j lies in its first episode and is not collector padding."""
+    n, t_max = done.shape[:2]
     valid = torch.ones(n, t_max, dtype=torch.bool)
     for j in range(n):
         ended = False
         for t in range(t_max):
             valid[j, t] = not ended and (mask is None or bool(mask[j, t]))
             ended = ended or bool(done[j, t])
+    return valid
+
+
+def _hand_centred(reward, valid, gamma, baseline):
+    """x_{j,t} - b_{j,t} in the absorbing-state G(PO)MDP, with explicit loops.
+
+    A finished row stays in an absorbing state paying 0 until the horizon: x = 0 there, it
+    counts among the N trajectories of the baseline, and its -b_t keeps counting. Rows
+    without a valid step are not trajectories (all zeros).
+    """
+    n, t_max = valid.shape
+    rows = [j for j in range(n) if bool(valid[j].any())]
     x = torch.zeros(n, t_max, dtype=reward.dtype)
-    for j in range(n):
+    for j in rows:
         for t in range(t_max):
             if valid[j, t]:
-                x[j, t] = gamma**t * reward[j, t, 0]
-    b = torch.zeros(t_max, dtype=reward.dtype)
-    if baseline is not None:
+                x[j, t] = gamma**t * reward[j, t].reshape(())
+    centred = torch.zeros(n, t_max, dtype=reward.dtype)
+    for j in rows:
         for t in range(t_max):
-            rows = [j for j in range(n) if valid[j, t]]
-            if rows:
-                b[t] = sum(x[j, t] for j in rows) / len(rows)
+            if baseline is None:
+                b = 0.0
+            elif baseline == "average":
+                b = sum(x[k, t] for k in rows) / len(rows)
+            else:  # leave_one_out
+                others = [k for k in rows if k != j]
+                b = sum(x[k, t] for k in others) / len(others) if others else 0.0
+            centred[j, t] = x[j, t] - b
+    return centred
+
+
+def _hand_gpomdp(weight, obs, action, reward, done, gamma, baseline, mask=None):
+    """Eq. 2 with the G(PO)MDP g(tau_j), written with explicit loops and analytic scores.
+
+    g(tau_j) = sum_{t<T} S_{j,t} (x_{j,t} - b_t), S_{j,t} the score summed over the valid
+    steps up to t (it stops growing once the row has ended).
+    """
+    valid = _hand_valid(done, mask)
+    centred = _hand_centred(reward, valid, gamma, baseline)
+    n, t_max = valid.shape
     grad = torch.zeros_like(weight)
     n_traj = 0
     for j in range(n):
         n_traj += bool(valid[j].any())
         cum_score = torch.zeros_like(weight)
         for t in range(t_max):
-            if not valid[j, t]:
-                continue
-            s = obs[j, t]
-            cum_score = cum_score + (action[j, t, 0] - weight @ s) * s / SIGMA**2
-            grad = grad + cum_score * (x[j, t] - b[t])
+            if valid[j, t]:
+                s = obs[j, t]
+                cum_score = cum_score + (action[j, t, 0] - weight @ s) * s / SIGMA**2
+            grad = grad + cum_score * centred[j, t]
     return grad / n_traj
 
 
@@ -104,7 +132,7 @@ def _loss_grad(loss, data, net):
 
 
 class TestAnalyticGradient:
-    @pytest.mark.parametrize("baseline", [None, "average"])
+    @pytest.mark.parametrize("baseline", [None, "average", "leave_one_out"])
     @pytest.mark.parametrize("gamma", [0.9, 1.0, 0.0])
     def test_matches_hand_computed_gpomdp(self, baseline, gamma):
         weight = torch.tensor([0.3, -0.5], dtype=torch.float64)

@@ -24,7 +24,7 @@ from torchrl.objectives.utils import _maybe_get_or_select, _sum_td_features
 from torchrl_nsd._trajectories import _squeeze_trailing, valid_step_mask
 from torchrl_nsd._validation import check_bool, check_choice, check_positive_real
 
-__all__ = ["GPOMDPLoss", "gpomdp_weights", "reverse_cumsum"]
+__all__ = ["GPOMDPLoss", "gpomdp_surrogate", "gpomdp_weights", "reverse_cumsum"]
 
 _BASELINES = (None, "average", "leave_one_out")
 _REDUCTIONS = ("mean", "sum", "none")
@@ -58,31 +58,94 @@ def gpomdp_weights(
 ) -> torch.Tensor:
     """The weight of ``log π(a_{j,t}|s_{j,t})`` in the G(PO)MDP estimator (Eq. 2), ``[..., N, T]``.
 
-    ``w_{j,t} = Σ_{t' ≥ t} (γ^{t'} r_{j,t'} − b_{t'})`` with the average discounted reward
-    baseline ``b_t = (1/N_t) Σ_j γ^t r_{j,t}`` over the ``N_t`` trajectories still running at
-    ``t`` (``"leave_one_out"``: each trajectory's own term left out; ``None``: no baseline).
-    Padding (``mask`` False) contributes nothing. Leading dimensions are independent batches
-    (e.g. seeds); the trajectories are dimension ``-2``.
+    ``w_{j,t} = Σ_{t' = t}^{T-1} (x_{j,t'} − b_{t'})`` with ``x_{j,t} = γ^t r_{j,t}`` and the
+    average discounted reward baseline ``b_t = (1/N) Σ_j x_{j,t}`` over all ``N`` trajectories
+    (``"leave_one_out"``: each trajectory's own term left out, ``b_t`` over the other
+    ``N − 1``; ``None``: no baseline).
+
+    A trajectory that ends before ``T`` (``mask`` False after its last valid step) sits in
+    an absorbing state with zero reward up to the horizon ``T``, as in the finite-horizon
+    MDP of the paper: its ``x`` is ``0`` there, it still counts in ``N`` and in ``b_t``, and
+    its ``−b_t`` terms keep counting, so that the estimate stays unbiased (see
+    :class:`GPOMDPLoss`). Rows with no valid step at all are not trajectories: they do not
+    count in ``N`` and their weights are ``0``. The weights of padding steps of the other
+    rows are returned but have no log-probability to multiply (see
+    :func:`gpomdp_surrogate`). Leading dimensions are independent batches (e.g. seeds);
+    the trajectories are dimension ``-2``.
+
+    Args:
+        reward: rewards ``r_{j,t}``, ``[..., N, T]``; values at padding are ignored.
+        mask: boolean validity mask of the same shape (``False`` = padding).
+        gamma: discount factor ``γ``.
+        baseline: ``"average"`` (default), ``"leave_one_out"`` or ``None``.
+
+    Returns:
+        A tensor of the shape of ``reward``.
 
     Examples:
         >>> r = torch.tensor([[1.0, 1.0], [0.0, 1.0]])
         >>> gpomdp_weights(r, torch.ones(2, 2, dtype=torch.bool), gamma=0.5)
         tensor([[ 0.5000,  0.0000],
                 [-0.5000,  0.0000]])
+        >>> # a constant alive reward: row 1 terminates after t=0, so surviving is credited
+        >>> alive = torch.tensor([[True, True], [True, False]])
+        >>> gpomdp_weights(torch.ones(2, 2), alive, gamma=1.0)
+        tensor([[ 0.5000,  0.5000],
+                [-0.5000, -0.5000]])
     """
+    # x_{j,t} = gamma^t r_{j,t}, zero in the absorbing state after termination and at padding
     reward = torch.where(mask, reward, torch.zeros_like(reward))
     t = torch.arange(reward.shape[-1], device=reward.device, dtype=reward.dtype)
-    x = reward * torch.as_tensor(gamma).to(reward) ** t  # x_{j,t} = gamma^t r_{j,t}
+    x = reward * torch.as_tensor(gamma).to(reward) ** t
     if baseline is not None:
-        n_valid = mask.sum(-2, keepdim=True)  # N_t, shape [..., 1, T]
-        b = x.sum(-2, keepdim=True) / n_valid.clamp_min(1)  # average discounted reward baseline
-        centred = torch.where(mask, x - b, torch.zeros_like(x))
+        counted = mask.any(-1, keepdim=True)  # [..., N, 1]: rows holding a trajectory
+        n_traj = counted.sum(-2, keepdim=True)  # N of Eq. 2, shape [..., 1, 1]
+        b = x.sum(-2, keepdim=True) / n_traj.clamp_min(1)  # average discounted reward baseline
+        # -b_t counts at every t < T for every trajectory, terminated or not
+        centred = torch.where(counted, x - b, torch.zeros_like(x))
         if baseline == "leave_one_out":
-            # x - (N_t b - x) / (N_t - 1) = N_t / (N_t - 1) (x - b)
-            scale = n_valid / (n_valid - 1).clamp_min(1)
-            centred = centred * torch.where(n_valid > 1, scale, torch.ones_like(scale))
+            # x - (N b - x) / (N - 1) = N / (N - 1) (x - b)
+            scale = n_traj / (n_traj - 1).clamp_min(1)
+            centred = centred * torch.where(n_traj > 1, scale, torch.ones_like(scale))
         x = centred
     return reverse_cumsum(x)
+
+
+def gpomdp_surrogate(
+    log_prob: torch.Tensor,
+    reward: torch.Tensor,
+    mask: torch.Tensor,
+    gamma: float | torch.Tensor,
+    baseline: str | None = "average",
+) -> torch.Tensor:
+    """Per-trajectory G(PO)MDP surrogate loss ``-Σ_t w_{j,t} log π(a_{j,t}|s_{j,t})``, ``[..., N]``.
+
+    Its mean over the trajectories (the ``1/N`` of Eq. 2) has gradient ``-∇̂_N J``. The
+    weights :func:`gpomdp_weights` are detached, and only valid steps (``mask`` True)
+    contribute: padding is selected out, not multiplied by zero, because log-probabilities
+    there may be non-finite. Leading dimensions are independent batches (e.g. seeds).
+
+    Args:
+        log_prob: ``log π(a_{j,t}|s_{j,t})`` under the current parameters, ``[..., N, T]``.
+        reward: rewards ``r_{j,t}``, ``[..., N, T]``.
+        mask: boolean validity mask, ``[..., N, T]``.
+        gamma: discount factor ``γ``.
+        baseline: ``"average"`` (default), ``"leave_one_out"`` or ``None``.
+
+    Returns:
+        A tensor of shape ``[..., N]``.
+
+    Examples:
+        >>> log_prob = torch.zeros(2, 2, requires_grad=True)
+        >>> alive = torch.tensor([[True, True], [True, False]])
+        >>> loss = gpomdp_surrogate(log_prob, torch.ones(2, 2), alive, gamma=1.0)
+        >>> loss.mean().backward()
+        >>> log_prob.grad
+        tensor([[-0.2500, -0.2500],
+                [ 0.2500,  0.0000]])
+    """
+    weight = gpomdp_weights(reward, mask, gamma, baseline).detach()
+    return torch.where(mask, -log_prob * weight, torch.zeros_like(log_prob)).sum(-1)
 
 
 def _sum_event(x: torch.Tensor, batch_dims: int) -> torch.Tensor:
@@ -100,31 +163,40 @@ class GPOMDPLoss(LossModule):
     steps where ``("collector", "mask")`` is ``False`` are padding). With the discounted
     rewards ``x_{j,t} = gamma^t r_{j,t}`` (exact ``gamma^t`` from the trajectory start) and
     the baseline ``b_t``, the G(PO)MDP estimate of the policy gradient (Eq. 2 of the
-    paper, Baxter & Bartlett 2001) is::
+    paper, Baxter & Bartlett 2001) over the horizon ``T`` is::
 
-        g = 1/N sum_j sum_t (sum_{t' <= t} grad log pi(a_{j,t'} | s_{j,t'})) (x_{j,t} - b_t)
+        g = 1/N sum_j sum_{t<T} (sum_{t' <= t, valid} grad log pi(a_{j,t'} | s_{j,t'})) (x_{j,t} - b_t)
 
-    and the loss is its surrogate, whose gradient is ``-g``::
+    and the loss is its surrogate (:func:`gpomdp_surrogate`), whose gradient is ``-g``::
 
-        loss_objective = -1/N sum_j sum_t log pi(a_{j,t} | s_{j,t}) sum_{t' >= t} (x_{j,t'} - b_t')
+        loss_objective = -1/N sum_j sum_{t valid} log pi(a_{j,t} | s_{j,t}) sum_{t <= t' < T} (x_{j,t'} - b_t')
 
-    where every sum runs over valid steps only. The log-probabilities are recomputed
-    under the current actor parameters from the stored actions (never re-sampled); the
-    behaviour log-prob that the collector stores is not read.
+    The log-probabilities are recomputed under the current actor parameters from the
+    stored actions (never re-sampled) and count at valid steps only; the behaviour
+    log-prob that the collector stores is not read.
 
     Baselines:
         - ``"average"``: the average discounted reward baseline of the paper,
-          ``b_t = mean_{j valid at t} x_{j,t}``. Because ``b_t`` contains sample ``j``
-          itself, the estimate has expectation ``(1 - 1/N) grad J`` (for rows of equal
-          length): the usual small shrinkage of a batch-mean baseline.
-        - ``"leave_one_out"``: ``b_t`` averages the other valid trajectories only, which
-          makes the estimate exactly unbiased; it equals ``"average"`` rescaled by
-          ``N_t / (N_t - 1)``, with ``N_t`` the number of rows valid at ``t``.
+          ``b_t = 1/N sum_j x_{j,t}`` over all ``N`` trajectories. Because ``b_t``
+          contains sample ``j`` itself, the estimate has expectation ``(1 - 1/N) grad J``:
+          the usual small shrinkage of a batch-mean baseline.
+        - ``"leave_one_out"``: ``b_t`` averages the other ``N - 1`` trajectories only,
+          which makes the estimate exactly unbiased; it equals ``"average"`` rescaled by
+          ``N / (N - 1)``.
         - ``None``: no baseline (``b_t = 0``), unbiased.
 
-        When rows end at different times (``done`` before ``T``), a baseline applied
-        only at valid steps is no longer exactly unbiased; fixed-horizon tasks such as
-        Pendulum are unaffected.
+        Rows that end before ``T`` (``done`` earlier, e.g. CartPole) are finished
+        trajectories of the finite-horizon MDP: each sits in an absorbing state with zero
+        reward until ``T``. So ``x_{j,t} = 0`` after its end, it still counts in ``N`` and
+        in ``b_t``, and its ``-b_t`` terms keep counting up to ``T``. This keeps the
+        baselines unbiased: the baseline term of row ``j`` is
+        ``sum_t S_{j,t} b_t`` with ``S_{j,t}`` the score summed over the steps taken up to
+        ``t``; each of those scores has zero mean given the history before it (whether
+        the step is taken depends on the past only), and the leave-one-out ``b_t`` is
+        independent of row ``j``, so the term has zero mean. Dropping ``-b_t`` after a
+        row's end would multiply it by ``1[t <= end_j]``, which depends on later actions
+        and biases the estimate: with a constant alive reward it cancels every reward and
+        the gradient is zero. Rows with no valid step at all are not counted.
 
     Args:
         actor_network (ProbabilisticTensorDictSequential): the policy; it must expose
@@ -135,7 +207,7 @@ class GPOMDPLoss(LossModule):
         baseline (str or None): ``"average"`` (default), ``"leave_one_out"`` or ``None``.
         reduction (str, optional): how the per-trajectory terms are combined:
             ``"mean"`` (default, the ``1/N`` of Eq. 2, ``N`` counting rows with at least
-            one valid step), ``"sum"``, or ``"none"`` (one value per trajectory, shape
+            one valid step, as the baseline does), ``"sum"``, or ``"none"`` (one value per trajectory, shape
             ``[N]``).
         functional (bool): whether the actor is functionalised, as in TorchRL's losses.
             Defaults to ``True``.
@@ -313,13 +385,10 @@ class GPOMDPLoss(LossModule):
         reward = torch.where(mask, reward, torch.zeros_like(reward))
         t = torch.arange(reward.shape[-1], device=reward.device, dtype=reward.dtype)
         x = reward * self.gamma.to(reward) ** t  # x_{j,t} = gamma^t r_{j,t} (diagnostics)
-        # sum_{t' >= t} (x_{j,t'} - b_t'): the weight of log pi(a_{j,t}|s_{j,t}) in Eq. 2
-        weight = gpomdp_weights(reward, mask, self.gamma, self.baseline).detach()
 
         log_prob, entropy = self._log_prob(tensordict)
-        # select rather than multiply: log-probs at padding may be non-finite
-        per_step = torch.where(mask, -log_prob * weight, torch.zeros_like(log_prob))
-        per_traj = per_step.sum(-1)  # [N]
+        # -sum_t w_{j,t} log pi(a_{j,t}|s_{j,t}): the per-trajectory surrogate of Eq. 2
+        per_traj = gpomdp_surrogate(log_prob, reward, mask, self.gamma, self.baseline)  # [N]
         row_valid = mask.any(-1)
         if self.reduction == "none":
             loss = per_traj
