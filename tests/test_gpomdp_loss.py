@@ -7,10 +7,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
-from torchrl.modules import MLP, NormalParamExtractor, ProbabilisticActor, TanhNormal
+from torchrl.modules import MLP, NormalParamExtractor, OneHotCategorical, ProbabilisticActor, TanhNormal
 from torchrl.objectives.value.functional import reward2go
 
-from torchrl_nsd.objectives import GPOMDPLoss, reverse_cumsum
+from torchrl_nsd.objectives import GPOMDPLoss, gpomdp_surrogate, gpomdp_weights, reverse_cumsum
 
 SIGMA = 0.7
 
@@ -278,6 +278,42 @@ class TestUnbiased:
         if shrink != 1.0:
             assert abs(grads.mean() - true_grad) > 4 * se
 
+    @pytest.mark.parametrize(
+        "baseline, shrink", [(None, 1.0), ("leave_one_out", 1.0), ("average", 0.75)]
+    )
+    def test_monte_carlo_early_termination(self, baseline, shrink):
+        """Alive reward: r_t = 1 - K (a_t - C2)^2, and the episode ends after a_t > C.
+
+        With p = P(a <= C) and m = E[r_t], J = sum_{t<T} gamma^t p^t m, so
+        dJ/dmu = sum_t gamma^t (t p^(t-1) p' m + p^t m').
+        """
+        torch.manual_seed(0)
+        mu, c, c2, k, gamma, n, t_max, n_batches = 0.0, 0.3, -0.5, 0.5, 0.9, 4, 3, 800
+        actor, net = _linear_gaussian_actor(torch.tensor([mu], dtype=torch.float64))
+        loss = GPOMDPLoss(actor, gamma=gamma, baseline=baseline)
+        obs = torch.ones(n_batches, n, t_max, 1, dtype=torch.float64)
+        action = mu + SIGMA * torch.randn(n_batches, n, t_max, 1, dtype=torch.float64)
+        reward = 1 - k * (action - c2) ** 2
+        done = action > c
+        done[..., -1, :] = True  # the horizon
+        grads = torch.stack(
+            [
+                _loss_grad(loss, _batch(obs[i], action[i], reward[i], done[i]), net)[0][0]
+                for i in range(n_batches)
+            ]
+        )
+        assert (done[..., :-1, :].sum() > 0.5 * n_batches * n).all()  # many early ends
+        normal = torch.distributions.Normal(0.0, 1.0)
+        z = torch.tensor((c - mu) / SIGMA)
+        p, dp = normal.cdf(z), -normal.log_prob(z).exp() / SIGMA
+        m, dm = 1 - k * (SIGMA**2 + (mu - c2) ** 2), -2 * k * (mu - c2)
+        true_grad = sum(gamma**t * (t * p ** (t - 1) * dp * m + p**t * dm) for t in range(t_max))
+        se = grads.std() / math.sqrt(n_batches)
+        assert abs(grads.mean() - shrink * true_grad) < 4 * se
+        assert abs(true_grad) > 10 * se  # the check has power against a zero gradient
+        if shrink != 1.0:
+            assert abs(grads.mean() - true_grad) > 4 * se
+
     def test_single_step_batch(self):
         actor, net = _linear_gaussian_actor(torch.tensor([0.5], dtype=torch.float64))
         obs = torch.ones(3, 1, 1, dtype=torch.float64)
@@ -416,3 +452,176 @@ class TestTorchRLActors:
         out = _check_output(GPOMDPLoss(actor, gamma=0.99), data)
         torch.testing.assert_close(out["mean_return"], data["next", "reward"].sum() / 3)
         assert out["mean_episode_length"] == 10
+
+
+def _old_gpomdp_weights(reward, mask, gamma, baseline="average"):
+    """gpomdp_weights as of f2ad1e9: b_t over the N_t rows still running, zeroed at padding."""
+    reward = torch.where(mask, reward, torch.zeros_like(reward))
+    t = torch.arange(reward.shape[-1], device=reward.device, dtype=reward.dtype)
+    x = reward * torch.as_tensor(gamma).to(reward) ** t
+    if baseline is not None:
+        n_valid = mask.sum(-2, keepdim=True)
+        b = x.sum(-2, keepdim=True) / n_valid.clamp_min(1)
+        centred = torch.where(mask, x - b, torch.zeros_like(x))
+        if baseline == "leave_one_out":
+            scale = n_valid / (n_valid - 1).clamp_min(1)
+            centred = centred * torch.where(n_valid > 1, scale, torch.ones_like(scale))
+        x = centred
+    return x.flip(-1).cumsum(-1).flip(-1)
+
+
+class _LinearSoftmax(torch.nn.Module):
+    """pi(a|s) = softmax(W s)_a: the score of W is (onehot(a) - softmax(W s)) s^T."""
+
+    def __init__(self, weight: torch.Tensor):
+        super().__init__()
+        self.weight = torch.nn.Parameter(weight.clone())
+
+    def forward(self, obs):
+        return obs @ self.weight.T
+
+
+def _linear_softmax_actor(weight):
+    net = _LinearSoftmax(weight)
+    module = TensorDictModule(net, in_keys=["observation"], out_keys=["logits"])
+    actor = ProbabilisticActor(module, in_keys=["logits"], distribution_class=OneHotCategorical)
+    return actor, net
+
+
+class TestEarlyTermination:
+    """Rows ending before T sit in an absorbing state (reward 0) up to the horizon T."""
+
+    # N=3, T=4, constant alive reward, rows of lengths 4, 2, 1 (CartPole-like)
+    ALIVE = torch.tensor([[1, 1, 1, 1], [1, 1, 0, 0], [1, 0, 0, 0]], dtype=torch.bool)
+    # by hand, gamma=1: x = ALIVE; b = [1, 2/3, 1/3, 1/3];
+    # w_{j,t} = sum_{t'>=t} (x_{j,t'} - b_t'), read at the valid steps only
+    HAND = {
+        "average": [[5 / 3, 5 / 3, 4 / 3, 2 / 3], [-1 / 3, -1 / 3], [-4 / 3]],
+        "leave_one_out": [[5 / 2, 5 / 2, 2, 1], [-1 / 2, -1 / 2], [-2]],
+        None: [[4, 3, 2, 1], [2, 1], [1]],
+    }
+
+    @pytest.mark.parametrize("baseline", ["average", "leave_one_out", None])
+    def test_constant_alive_reward_by_hand(self, baseline):
+        w = gpomdp_weights(torch.ones(3, 4, dtype=torch.float64), self.ALIVE, 1.0, baseline)
+        got = [w[j][self.ALIVE[j]].tolist() for j in range(3)]
+        for row, want in zip(got, self.HAND[baseline]):
+            assert row == pytest.approx(want)
+
+    @pytest.mark.parametrize("baseline", ["average", "leave_one_out", None])
+    @pytest.mark.parametrize("gamma", [0.9, 1.0])
+    def test_weights_match_loops(self, baseline, gamma):
+        # rows end at t = 3, 1, 0; row 3 is collector padding only (not a trajectory)
+        reward = torch.randn(4, 4, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+        done = torch.zeros(4, 4, dtype=torch.bool)
+        done[1, 1] = done[2, 0] = True
+        mask = torch.ones(4, 4, dtype=torch.bool)
+        mask[3] = False
+        valid = _hand_valid(done, mask)
+        centred = _hand_centred(reward, valid, gamma, baseline)
+        want = torch.zeros_like(centred)
+        for j in range(4):
+            for t in range(4):
+                want[j, t] = sum(centred[j, u] for u in range(t, 4))
+        got = gpomdp_weights(torch.where(valid, reward, float("nan")), valid, gamma, baseline)
+        torch.testing.assert_close(got, want)
+        assert (got[3] == 0).all()
+
+    def test_padding_rows_are_not_trajectories(self):
+        weight = torch.tensor([0.3, -0.5], dtype=torch.float64)
+        obs, action, reward, done = _random_batch(n=3, t=4)
+        actor, _ = _linear_gaussian_actor(weight)
+        pad = lambda x, v: torch.cat([x, torch.full_like(x[:1], v)])  # noqa: E731
+        mask = pad(torch.ones(3, 4, 1, dtype=torch.bool), False)
+        data = _batch(pad(obs, 1.0), pad(action, 0.0), pad(reward, 5.0), pad(done, False), mask)
+        for baseline in ("average", "leave_one_out"):
+            ref = GPOMDPLoss(actor, baseline=baseline)(_batch(obs, action, reward, done))
+            out = GPOMDPLoss(actor, baseline=baseline)(data)
+            torch.testing.assert_close(out["loss_objective"], ref["loss_objective"])
+
+    @pytest.mark.parametrize("baseline", ["average", "leave_one_out", None])
+    def test_linear_softmax_gradient(self, baseline):
+        g = torch.Generator().manual_seed(4)
+        n, t_max, d, n_act, gamma = 3, 4, 2, 3, 0.95
+        weight = torch.randn(n_act, d, generator=g, dtype=torch.float64)
+        obs = torch.randn(n, t_max, d, generator=g, dtype=torch.float64)
+        idx = torch.randint(n_act, (n, t_max), generator=g)
+        action = torch.nn.functional.one_hot(idx, n_act).to(torch.float64)
+        reward = torch.ones(n, t_max, 1, dtype=torch.float64)  # alive reward
+        done = torch.zeros(n, t_max, 1, dtype=torch.bool)
+        done[1, 1] = done[2, 2] = True
+        actor, net = _linear_softmax_actor(weight)
+        loss = GPOMDPLoss(actor, gamma=gamma, baseline=baseline)
+        got, _ = _loss_grad(loss, _batch(obs, action, reward, done), net)
+        valid = _hand_valid(done)
+        centred = _hand_centred(reward, valid, gamma, baseline)
+        want = torch.zeros_like(weight)
+        for j in range(n):
+            cum_score = torch.zeros_like(weight)
+            for t in range(t_max):
+                if valid[j, t]:
+                    probs = torch.softmax(weight @ obs[j, t], -1)
+                    cum_score = cum_score + torch.outer(action[j, t] - probs, obs[j, t])
+                want = want + cum_score * centred[j, t]
+        torch.testing.assert_close(got, want / n)
+        if baseline is not None:
+            assert want.abs().max() > 1e-2  # the alive reward is not cancelled
+
+
+class TestFixedHorizonUnchanged:
+    """Without early ends (Pendulum: done only at t = T-1) the results are bitwise those of f2ad1e9."""
+
+    @pytest.mark.parametrize("baseline", ["average", "leave_one_out", None])
+    @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+    def test_weights_bitwise(self, baseline, dtype):
+        g = torch.Generator().manual_seed(2)
+        reward = torch.randn(3, 7, 11, generator=g, dtype=dtype) - 5  # [seeds, N, T]
+        mask = torch.ones(3, 7, 11, dtype=torch.bool)
+        for gamma in (0.99, torch.tensor(0.9, dtype=torch.float64)):
+            new = gpomdp_weights(reward, mask, gamma, baseline)
+            assert torch.equal(new, _old_gpomdp_weights(reward, mask, gamma, baseline))
+
+    @pytest.mark.parametrize("baseline", ["average", "leave_one_out"])
+    def test_loss_bitwise(self, baseline):
+        g = torch.Generator().manual_seed(3)
+        n, t_max = 6, 9
+        obs = torch.randn(n, t_max, 3, generator=g)
+        action = torch.randn(n, t_max, 1, generator=g)
+        reward = torch.randn(n, t_max, 1, generator=g)
+        done = torch.zeros(n, t_max, 1, dtype=torch.bool)
+        done[:, -1] = True
+        actor = _mlp_actor(3, torch.distributions.Normal)
+        loss = GPOMDPLoss(actor, baseline=baseline, reduction="none")
+        per_traj = loss(_batch(obs, action, reward, done))["loss_objective"]
+        grad = torch.autograd.grad(per_traj.sum(), list(loss.actor_network_params.values(True, True)))
+        with loss.actor_network_params.to_module(loss.actor_network):
+            log_prob = loss.actor_network.get_dist(_batch(obs, action, reward, done)).log_prob(action)
+        log_prob = log_prob.sum(-1)
+        mask = torch.ones(n, t_max, dtype=torch.bool)
+        old_w = _old_gpomdp_weights(reward[..., 0], mask, loss.gamma, baseline)
+        old = torch.where(mask, -log_prob * old_w, torch.zeros_like(log_prob)).sum(-1)
+        old_grad = torch.autograd.grad(old.sum(), list(loss.actor_network_params.values(True, True)))
+        assert torch.equal(per_traj, old)
+        assert all(torch.equal(a, b) for a, b in zip(grad, old_grad))
+
+
+class TestSurrogate:
+    def test_leading_dims_are_independent(self):
+        g = torch.Generator().manual_seed(5)
+        log_prob = torch.randn(2, 4, 5, generator=g, requires_grad=True)
+        reward = torch.randn(2, 4, 5, generator=g)
+        mask = torch.ones(2, 4, 5, dtype=torch.bool)
+        mask[0, 1, 2:] = False
+        mask[1, :, 4:] = False
+        batched = gpomdp_surrogate(log_prob, reward, mask, 0.9)
+        assert batched.shape == (2, 4)
+        for s in range(2):
+            torch.testing.assert_close(batched[s], gpomdp_surrogate(log_prob[s], reward[s], mask[s], 0.9))
+
+    def test_non_finite_padding_and_detached_weights(self):
+        log_prob = torch.tensor([[0.0, -float("inf")]], requires_grad=True)
+        mask = torch.tensor([[True, False]])
+        out = gpomdp_surrogate(log_prob, torch.tensor([[2.0, float("nan")]]), mask, 1.0, baseline=None)
+        out.sum().backward()
+        assert torch.equal(out, torch.tensor([-0.0]))
+        assert torch.equal(log_prob.grad, torch.tensor([[-2.0, 0.0]]))
