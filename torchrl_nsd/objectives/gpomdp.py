@@ -33,11 +33,10 @@ _REDUCTIONS = ("mean", "sum", "none")
 def reverse_cumsum(x: torch.Tensor, dim: int = -1) -> torch.Tensor:
     """Undiscounted reward-to-go ``y_t = sum_{t' >= t} x_t'`` along ``dim``.
 
-    The G(PO)MDP loss applies it to rewards that are already discounted from the start of
-    the trajectory (``x_t = gamma^t r_t``). TorchRL's
-    :func:`~torchrl.objectives.value.functional.reward2go` with ``gamma=1`` computes the
-    same sum, but through an ``O(T^2)`` convolution over split-and-padded episodes, so
-    the plain flip-cumsum is used here.
+    The G(PO)MDP loss applies it to rewards already discounted from the trajectory start
+    (``x_t = gamma^t r_t``). TorchRL's :func:`~torchrl.objectives.value.functional.reward2go`
+    with ``gamma=1`` computes the same sum through an ``O(T^2)`` convolution over
+    split-and-padded episodes, so the plain flip-cumsum is used here.
 
     Args:
         x: tensor to sum.
@@ -53,6 +52,12 @@ def reverse_cumsum(x: torch.Tensor, dim: int = -1) -> torch.Tensor:
     return x.flip(dim).cumsum(dim).flip(dim)
 
 
+def _discount(reward: torch.Tensor, gamma: float | torch.Tensor) -> torch.Tensor:
+    """``γ^t r_t``, with ``t`` counted from the start of the trajectory (the last dimension)."""
+    t = torch.arange(reward.shape[-1], device=reward.device, dtype=reward.dtype)
+    return reward * torch.as_tensor(gamma).to(reward) ** t
+
+
 def gpomdp_weights(
     reward: torch.Tensor, mask: torch.Tensor, gamma: float | torch.Tensor, baseline: str | None = "average"
 ) -> torch.Tensor:
@@ -63,15 +68,11 @@ def gpomdp_weights(
     (``"leave_one_out"``: each trajectory's own term left out, ``b_t`` over the other
     ``N − 1``; ``None``: no baseline).
 
-    A trajectory that ends before ``T`` (``mask`` False after its last valid step) sits in
-    an absorbing state with zero reward up to the horizon ``T``, as in the finite-horizon
-    MDP of the paper: its ``x`` is ``0`` there, it still counts in ``N`` and in ``b_t``, and
-    its ``−b_t`` terms keep counting, so that the estimate stays unbiased (see
-    :class:`GPOMDPLoss`). Rows with no valid step at all are not trajectories: they do not
-    count in ``N`` and their weights are ``0``. The weights of padding steps of the other
-    rows are returned but have no log-probability to multiply (see
-    :func:`gpomdp_surrogate`). Leading dimensions are independent batches (e.g. seeds);
-    the trajectories are dimension ``-2``.
+    A trajectory that ends before ``T`` sits in an absorbing state with zero reward up to
+    the horizon: ``x = 0`` there, yet it counts in ``N`` and its ``−b_t`` terms keep
+    counting, which keeps the estimate unbiased (see :class:`GPOMDPLoss`). Rows with no
+    valid step are not trajectories (not in ``N``, weights ``0``). Leading dimensions are
+    independent batches (e.g. seeds); the trajectories are dimension ``-2``.
 
     Args:
         reward: rewards ``r_{j,t}``, ``[..., N, T]``; values at padding are ignored.
@@ -93,10 +94,8 @@ def gpomdp_weights(
         tensor([[ 0.5000,  0.5000],
                 [-0.5000, -0.5000]])
     """
-    # x_{j,t} = gamma^t r_{j,t}, zero in the absorbing state after termination and at padding
-    reward = torch.where(mask, reward, torch.zeros_like(reward))
-    t = torch.arange(reward.shape[-1], device=reward.device, dtype=reward.dtype)
-    x = reward * torch.as_tensor(gamma).to(reward) ** t
+    # Eq. 2 with the G(PO)MDP g(tau_j); x_{j,t} = gamma^t r_{j,t}, zero in the absorbing state
+    x = _discount(torch.where(mask, reward, torch.zeros_like(reward)), gamma)
     if baseline is not None:
         counted = mask.any(-1, keepdim=True)  # [..., N, 1]: rows holding a trajectory
         n_traj = counted.sum(-2, keepdim=True)  # N of Eq. 2, shape [..., 1, 1]
@@ -112,10 +111,7 @@ def gpomdp_weights(
 
 
 def gpomdp_surrogate(
-    log_prob: torch.Tensor,
-    reward: torch.Tensor,
-    mask: torch.Tensor,
-    gamma: float | torch.Tensor,
+    log_prob: torch.Tensor, reward: torch.Tensor, mask: torch.Tensor, gamma: float | torch.Tensor,
     baseline: str | None = "average",
 ) -> torch.Tensor:
     """Per-trajectory G(PO)MDP surrogate loss ``-Σ_t w_{j,t} log π(a_{j,t}|s_{j,t})``, ``[..., N]``.
@@ -127,10 +123,7 @@ def gpomdp_surrogate(
 
     Args:
         log_prob: ``log π(a_{j,t}|s_{j,t})`` under the current parameters, ``[..., N, T]``.
-        reward: rewards ``r_{j,t}``, ``[..., N, T]``.
-        mask: boolean validity mask, ``[..., N, T]``.
-        gamma: discount factor ``γ``.
-        baseline: ``"average"`` (default), ``"leave_one_out"`` or ``None``.
+        reward, mask, gamma, baseline: as in :func:`gpomdp_weights`.
 
     Returns:
         A tensor of shape ``[..., N]``.
@@ -169,7 +162,7 @@ class GPOMDPLoss(LossModule):
 
     and the loss is its surrogate (:func:`gpomdp_surrogate`), whose gradient is ``-g``::
 
-        loss_objective = -1/N sum_j sum_{t valid} log pi(a_{j,t} | s_{j,t}) sum_{t <= t' < T} (x_{j,t'} - b_t')
+        loss_objective = -1/N sum_j sum_{t valid} log pi(a_{j,t}|s_{j,t}) sum_{t<=t'<T} (x_{j,t'} - b_t')
 
     The log-probabilities are recomputed under the current actor parameters from the
     stored actions (never re-sampled) and count at valid steps only; the behaviour
@@ -185,18 +178,16 @@ class GPOMDPLoss(LossModule):
           ``N / (N - 1)``.
         - ``None``: no baseline (``b_t = 0``), unbiased.
 
-        Rows that end before ``T`` (``done`` earlier, e.g. CartPole) are finished
-        trajectories of the finite-horizon MDP: each sits in an absorbing state with zero
-        reward until ``T``. So ``x_{j,t} = 0`` after its end, it still counts in ``N`` and
-        in ``b_t``, and its ``-b_t`` terms keep counting up to ``T``. This keeps the
-        baselines unbiased: the baseline term of row ``j`` is
-        ``sum_t S_{j,t} b_t`` with ``S_{j,t}`` the score summed over the steps taken up to
-        ``t``; each of those scores has zero mean given the history before it (whether
-        the step is taken depends on the past only), and the leave-one-out ``b_t`` is
-        independent of row ``j``, so the term has zero mean. Dropping ``-b_t`` after a
-        row's end would multiply it by ``1[t <= end_j]``, which depends on later actions
-        and biases the estimate: with a constant alive reward it cancels every reward and
-        the gradient is zero. Rows with no valid step at all are not counted.
+        Rows that end before ``T`` (e.g. CartPole) are finished trajectories of the
+        finite-horizon MDP, in an absorbing state with zero reward until ``T``: their
+        ``x_{j,t}`` is 0 after the end, they still count in ``N`` and in ``b_t``, and their
+        ``-b_t`` terms keep counting up to ``T``. This keeps the estimate unbiased: the
+        baseline term of row ``j`` is ``sum_t S_{j,t} b_t``, ``S_{j,t}`` the score summed
+        over the steps taken up to ``t``; each score has zero mean given the history before
+        it (whether a step is taken depends on the past only) and the leave-one-out
+        ``b_t`` is independent of row ``j``. Dropping ``-b_t`` after a row's end would
+        multiply it by ``1[t <= end_j]``, which depends on later actions: a bias that, with
+        a constant alive reward, cancels every reward and zeroes the gradient.
 
     Args:
         actor_network (ProbabilisticTensorDictSequential): the policy; it must expose
@@ -383,8 +374,7 @@ class GPOMDPLoss(LossModule):
             )
         reward = _squeeze_trailing(tensordict.get(self.tensor_keys.reward), 2)
         reward = torch.where(mask, reward, torch.zeros_like(reward))
-        t = torch.arange(reward.shape[-1], device=reward.device, dtype=reward.dtype)
-        x = reward * self.gamma.to(reward) ** t  # x_{j,t} = gamma^t r_{j,t} (diagnostics)
+        x = _discount(reward, self.gamma)  # x_{j,t} = gamma^t r_{j,t} (diagnostics)
 
         log_prob, entropy = self._log_prob(tensordict)
         # -sum_t w_{j,t} log pi(a_{j,t}|s_{j,t}): the per-trajectory surrogate of Eq. 2
