@@ -78,14 +78,18 @@ def _welch(new: torch.Tensor, old: torch.Tensor) -> tuple[torch.Tensor, torch.Te
         from scipy import stats
     except ImportError as err:  # pragma: no cover - scipy ships with the dev extra
         raise ImportError("method='welch' needs scipy: pip install scipy") from err
-    statistic = welch_statistic(new, old)
+    shape = new.shape[:-1]
+    statistic = welch_statistic(new, old).reshape(-1)
+    new, old = new.reshape(-1, new.shape[-1]), old.reshape(-1, old.shape[-1])
     constant = (new.amax(-1) == new.amin(-1)) & (old.amax(-1) == old.amin(-1))
-    degenerate = constant | ~statistic.isfinite()
-    res = stats.ttest_ind(new.cpu().numpy(), old.cpu().numpy(), axis=-1, equal_var=False)
-    pvalue = torch.as_tensor(res.pvalue, dtype=torch.float64).reshape(statistic.shape)
-    pvalue = torch.where(degenerate, (statistic == 0).to(torch.float64), pvalue)
-    statistic = torch.where(degenerate, statistic,
-                            torch.as_tensor(res.statistic, dtype=torch.float64).reshape(statistic.shape))
+    regular = ~constant & statistic.isfinite()
+    # degenerate tests: p = 1 for equal means (t = 0), 0 otherwise (t = ±inf)
+    pvalue = (statistic == 0).to(torch.float64)
+    if bool(regular.any()):  # scipy only on the regular tests (it warns and gives NaN on the others)
+        res = stats.ttest_ind(new[regular].cpu().numpy(), old[regular].cpu().numpy(), axis=-1, equal_var=False)
+        statistic[regular] = torch.as_tensor(res.statistic, dtype=torch.float64, device=statistic.device).reshape(-1)
+        pvalue[regular] = torch.as_tensor(res.pvalue, dtype=torch.float64, device=pvalue.device).reshape(-1)
+    statistic, pvalue = statistic.reshape(shape), pvalue.reshape(shape)
     return statistic, pvalue
 
 
