@@ -60,6 +60,12 @@ def _river_drift():
     return drift
 
 
+def _check_forgetting_factor(alpha) -> float:
+    if isinstance(alpha, bool) or not isinstance(alpha, Real) or not 0.0 < float(alpha) <= 1.0:
+        raise ValueError(f"alpha must be a number in (0, 1], got {alpha!r}")
+    return float(alpha)
+
+
 def _as_value(value) -> float:
     """``value`` (a real number or a one-element tensor) as a finite float."""
     if isinstance(value, torch.Tensor):
@@ -129,8 +135,7 @@ class StreamingDetector:
     """Common interface of the river-backed change detectors on a scalar stream.
 
     Subclasses set :attr:`river_name` (the class in ``river.drift``), :attr:`sensitivity`
-    (the parameter :meth:`calibrate` tunes) and the mapping between that parameter and an
-    unbounded search variable ``u`` in which the ARL0 increases.
+    (the parameter :meth:`calibrate` tunes, searched in a log scale) and its starting value.
     """
 
     river_name: ClassVar[str]
@@ -144,18 +149,16 @@ class StreamingDetector:
         self._n_seen = 0
         self._alarms: list[int] = []
 
-    # -- subclass hooks ------------------------------------------------------------------
     @classmethod
     def _build(cls, params: dict[str, Any]):
         return getattr(_river_drift(), cls.river_name)(**params)
 
-    @staticmethod
-    def _to_param(u: float) -> float:  # search variable -> parameter value
-        raise NotImplementedError
+    # calibration search variable u: parameter = exp(_direction * u), and the ARL0 grows with u
+    _direction: ClassVar[float] = 1.0
 
-    @staticmethod
-    def _to_search(value: float) -> float:  # parameter value -> search variable
-        raise NotImplementedError
+    @classmethod
+    def _to_param(cls, u: float) -> float:
+        return math.exp(cls._direction * u)
 
     @classmethod
     def _initial_value(cls, scale: float) -> float:  # starting point of the bracket search
@@ -312,7 +315,7 @@ class StreamingDetector:
 
         lo, hi = cls._search_range
         lo_est = hi_est = None
-        u, step = cls._to_search(cls._initial_value(scale)), math.log(2.0)
+        u, step = cls._direction * math.log(cls._initial_value(scale)), math.log(2.0)
         for _ in range(_MAX_EXPANSIONS):  # bracket: ARL0(lo) < target <= ARL0(hi)
             u = min(max(u, lo), hi)
             est = estimate(u)
@@ -404,17 +407,9 @@ class PageHinkleyDetector(StreamingDetector):
             threshold=check_positive_real("threshold", threshold),
             delta=check_positive_real("delta", delta, allow_zero=True),
             min_instances=check_positive_int("min_instances", min_instances),
-            alpha=_check_forgetting(alpha),
+            alpha=_check_forgetting_factor(alpha),
             mode=check_choice("mode", mode, ("both", "up", "down")),
         )
-
-    @staticmethod
-    def _to_param(u: float) -> float:
-        return math.exp(u)
-
-    @staticmethod
-    def _to_search(value: float) -> float:
-        return math.log(value)
 
     @classmethod
     def _initial_value(cls, scale: float) -> float:
@@ -445,6 +440,8 @@ class ADWINDetector(StreamingDetector):
 
     river_name = "ADWIN"
     sensitivity = "delta"
+    _search_range = (1e-9, 700.0)  # of u = -log(delta): the ARL0 grows with u
+    _direction = -1.0
 
     def __init__(
         self,
@@ -463,24 +460,7 @@ class ADWINDetector(StreamingDetector):
             grace_period=check_positive_int("grace_period", grace_period),
         )
 
-    # u = -log(delta) > 0: the ARL0 grows with u
-    _search_range = (1e-9, 700.0)
-
-    @staticmethod
-    def _to_param(u: float) -> float:
-        return math.exp(-u)
-
-    @staticmethod
-    def _to_search(value: float) -> float:
-        return -math.log(value)
-
     @classmethod
     def _initial_value(cls, scale: float) -> float:
         return 0.002
 
-
-def _check_forgetting(alpha) -> float:
-    ok = isinstance(alpha, Real) and not isinstance(alpha, bool) and 0.0 < float(alpha) <= 1.0
-    if not ok:
-        raise ValueError(f"alpha must be a number in (0, 1], got {alpha!r}")
-    return float(alpha)
