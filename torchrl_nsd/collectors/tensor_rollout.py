@@ -8,7 +8,7 @@ bookkeeping of each step costs far more than its maths, and one learning iterati
 
 :class:`TensorRolloutCollector` keeps the collector interface (iterator, ``set_seed``,
 ``state_dict``, ``shutdown``, ...) and the batch layout, but runs the ``T`` steps as one
-tensor program: the env's own pure-tensor functions (``_initial_state``, ``_observation``,
+tensor program: the env's own pure-tensor functions (``initial_state``, ``observation``,
 ``dynamics`` of :class:`~torchrl_nsd.envs.pendulum.VectorControlEnv`), the policy's
 ``nn.Module`` on plain tensors, and each :class:`~torchrl_nsd.envs.DriftTransform`'s own
 perturbation at its current clock. It consumes the env's and torch's random streams exactly
@@ -31,79 +31,15 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.collectors import BaseCollector
 from torchrl.envs import EnvBase, TransformedEnv
-from torchrl.envs.transforms import Compose
 from torchrl.envs.utils import ExplorationType
 
 from torchrl_nsd._validation import check_positive_int
 from torchrl_nsd.collectors._policy import UnsupportedRolloutError, _PolicyPlan
-from torchrl_nsd.envs.drift import DriftTransform
-from torchrl_nsd.envs.pendulum import VectorControlEnv
+from torchrl_nsd.collectors.rollout import BatchDrift, rollout_steps, split_env
 
 __all__ = ["TensorRolloutCollector", "UnsupportedRolloutError"]
 
-# entries a step of a VectorControlEnv produces (and a DriftTransform may perturb)
-_STEP_KEYS = ("observation", "state", "reward")
-
 logger = logging.getLogger(__name__)
-
-
-def _split_env(env: EnvBase) -> tuple[VectorControlEnv, list[DriftTransform]]:
-    """The base env and its drift transforms (in order); raises if anything else is there."""
-    transforms: list = []
-    base = env
-    if isinstance(env, TransformedEnv):
-        base = env.base_env
-        t = env.transform
-        transforms = list(t.transforms) if isinstance(t, Compose) else [t]
-    if not isinstance(base, VectorControlEnv) or len(base.batch_size) != 1:
-        raise UnsupportedRolloutError(
-            f"TensorRolloutCollector needs a VectorControlEnv (VectorPendulumEnv, VectorMountainCarEnv), "
-            f"bare or in a TransformedEnv; got {type(base).__name__}. Use torchrl's Collector."
-        )
-    for t in transforms:
-        if type(t) is not DriftTransform:
-            raise UnsupportedRolloutError(
-                f"TensorRolloutCollector only reproduces DriftTransform, got {type(t).__name__}. "
-                "Use torchrl's Collector."
-            )
-        if t.clock_type != "iteration":
-            raise UnsupportedRolloutError(
-                f"TensorRolloutCollector needs DriftTransform(clock='iteration') (constant within "
-                f"a batch), got clock={t.clock_type!r}. Use torchrl's Collector."
-            )
-        bad = [k for k in t.in_keys if k not in _STEP_KEYS]
-        if bad:
-            raise UnsupportedRolloutError(f"DriftTransform in_keys {bad} are not among {_STEP_KEYS}")
-    return base, transforms
-
-
-class _BatchDrift:
-    """The drift transforms at their clock for one batch, as additive offsets per entry.
-
-    Each offset is the transform's own perturbation of a zero row (``DriftTransform._add``),
-    so ``value + offset`` equals ``_add(value, drift)`` (which adds ``drift`` to the
-    indexed components) without its per-step clone and index assignment.
-    """
-
-    def __init__(self, transforms: list[DriftTransform]):
-        self.values = [(t, t.current_drift()) for t in transforms]
-        self._offsets: dict[str, list[torch.Tensor]] = {}
-
-    def entries(self, n: int) -> dict:
-        """The ``[n, 1]`` drift entries (``drift_key``) written next to the perturbed ones."""
-        return {t.drift_key: nu.expand(n, 1) for t, nu in self.values}
-
-    def perturb(self, values: dict) -> dict:
-        """Perturbs, in transform order, the entries of ``values`` that the transforms name."""
-        for key, value in values.items():
-            offsets = self._offsets.get(key)
-            if offsets is None:
-                zero = torch.zeros_like(value[:1])
-                offsets = self._offsets[key] = [t._add(zero, nu) for t, nu in self.values if key in t.in_keys]
-            for offset in offsets:
-                value = value + offset
-            values[key] = value
-        return values
 
 
 class TensorRolloutCollector(BaseCollector):
@@ -156,7 +92,7 @@ class TensorRolloutCollector(BaseCollector):
         exploration_type: ExplorationType = ExplorationType.RANDOM,
     ) -> None:
         super().__init__()
-        self._base, self._drifts = _split_env(env)
+        self._base, self._drifts = split_env(env)
         self._plan = _PolicyPlan(policy, exploration_type)
         n = self._base.num_envs
         frames_per_batch = check_positive_int("frames_per_batch", frames_per_batch)
@@ -188,7 +124,7 @@ class TensorRolloutCollector(BaseCollector):
     def supports(env: EnvBase, policy, exploration_type: ExplorationType = ExplorationType.RANDOM) -> bool:
         """Whether this collector reproduces ``Collector`` for ``env`` and ``policy`` (else logs why)."""
         try:
-            _split_env(env)
+            split_env(env)
             _PolicyPlan(policy, exploration_type)
         except UnsupportedRolloutError as err:
             logger.info("TensorRolloutCollector not used: %s", err)
@@ -201,13 +137,13 @@ class TensorRolloutCollector(BaseCollector):
         self._next_traj_id += n
         return ids
 
-    def _initial(self, drift: _BatchDrift) -> dict:
-        """Fresh reset data for every env (draws ``_initial_state(N)`` as ``env.reset``)."""
-        state = self._base._initial_state(self.n_env)
-        return drift.perturb({"observation": self._base._observation(state), "state": state})
+    def _initial(self, drift: BatchDrift) -> dict:
+        """Fresh reset data for every env (draws ``initial_state(N)`` as ``env.reset``)."""
+        state = self._base.initial_state(self.n_env)
+        return drift.perturb({"observation": self._base.observation(state), "state": state})
 
-    def _reset_carrier(self, drift: _BatchDrift | None = None) -> dict:
-        drift = _BatchDrift(self._drifts) if drift is None else drift
+    def _reset_carrier(self, drift: BatchDrift | None = None) -> dict:
+        drift = BatchDrift(self._drifts) if drift is None else drift
         carrier = self._initial(drift)
         carrier["step_count"] = torch.zeros((self.n_env, 1), dtype=torch.int64, device=self._base.device)
         carrier["traj_ids"] = self._new_traj_ids(self.n_env)
@@ -217,43 +153,38 @@ class TensorRolloutCollector(BaseCollector):
     @torch.no_grad()
     def rollout(self) -> TensorDictBase:
         """Collects one ``[N, T]`` batch (the env's and torch's RNG used as by ``Collector``)."""
-        base, n, plan = self._base, self.n_env, self._plan
-        drift = _BatchDrift(self._drifts)  # "iteration" clock: constant within the batch
+        n, plan = self.n_env, self._plan
+        drift = BatchDrift(self._drifts)  # "iteration" clock: constant within the batch
         if self.reset_at_each_iter:
             self._carrier = self._reset_carrier(drift)
-        c = self._carrier
-        obs, state, step, ids = c["observation"], c["state"], c["step_count"], c["traj_ids"]
+        carrier = dict(self._carrier)
         # without a reset, time 0 carries the drift entries of the previous batch's last step
-        first_drift, drift_values = c["drift"], drift.entries(n)
-        root = {k: [] for k in ("observation", "state", "step_count", "traj_ids", *plan.out_keys)}
-        nxt = {k: [] for k in ("observation", "state", "step_count", "reward", "done", "terminated", "truncated")}
-        for t in range(self.frames_per_batch):
-            values = {"observation": obs, "state": state, "step_count": step}
+        first_drift, drift_values = carrier.pop("drift"), drift.entries(n)
+
+        def act(t: int, values: dict) -> None:
             values.update(drift_values if t else first_drift)
             plan.act(values)
-            new_state, reward, terminated = base.dynamics(state, values[plan.action_key])
-            new_step = step + 1
-            truncated = base._truncation(new_step)
-            done = terminated | truncated
-            out = drift.perturb({"observation": base._observation(new_state), "state": new_state, "reward": reward})
-            values["traj_ids"] = ids
+
+        def reset(done: torch.Tensor, c: dict) -> None:  # EnvBase.maybe_reset: fresh draws for all, kept where done
+            fresh = self._initial(drift)
+            c["observation"] = torch.where(done, fresh["observation"], c["observation"])
+            c["state"] = torch.where(done, fresh["state"], c["state"])
+            c["step_count"] = c["step_count"].masked_fill(done, 0)
+            mask = done.squeeze(-1)
+            c["traj_ids"] = c["traj_ids"].masked_scatter(mask, self._new_traj_ids(int(mask.sum())))
+
+        root = {k: [] for k in ("observation", "state", "step_count", "traj_ids", *plan.out_keys)}
+        nxt = {k: [] for k in ("observation", "state", "step_count", "reward", "done", "terminated", "truncated")}
+        steps = rollout_steps(self._base, drift, carrier, act, self.frames_per_batch, action_key=plan.action_key, reset=reset)
+        for values, out in steps:
             for key, lst in root.items():
                 lst.append(values[key])
-            out.update(step_count=new_step, done=done, terminated=terminated, truncated=truncated)
             for key, lst in nxt.items():
                 lst.append(out[key])
-            obs, state, step = out["observation"], out["state"], new_step
-            if done.any():  # EnvBase.maybe_reset: fresh draws for all envs, kept where done
-                fresh = self._initial(drift)
-                obs = torch.where(done, fresh["observation"], obs)
-                state = torch.where(done, fresh["state"], state)
-                step = step.masked_fill(done, 0)
-                mask = done.squeeze(-1)
-                ids = ids.masked_scatter(mask, self._new_traj_ids(int(mask.sum())))
-        self._carrier = {"observation": obs, "state": state, "step_count": step, "traj_ids": ids, "drift": drift_values}
+        self._carrier = {**carrier, "drift": drift_values}
         return self._assemble(root, nxt, drift, first_drift)
 
-    def _assemble(self, root: dict, nxt: dict, drift: _BatchDrift, first_drift: dict) -> TensorDictBase:
+    def _assemble(self, root: dict, nxt: dict, drift: BatchDrift, first_drift: dict) -> TensorDictBase:
         n, t_len = self.n_env, self.frames_per_batch
         ids = torch.stack(root.pop("traj_ids"), 1)
         data = {k: torch.stack(v, 1) for k, v in root.items()}

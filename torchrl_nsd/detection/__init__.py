@@ -11,10 +11,18 @@ from .batch_comparison import ChangeTestResult, change_test, policy_distribution
 from .bootstrap import BootstrapTestResult, bootstrap_mean_test, welch_statistic
 from .cusum import WindowedCUSUM, arl0, expected_delay, threshold_for_arl0
 from .schedule import MIN_EFFECTIVE_SAMPLE_SIZE, NSDSchedule
+from .returns_test import episode_returns, returns_change_test
+from .streaming import ADWINDetector, CalibrationResult, PageHinkleyDetector, StreamingDetector
 from .renyi import log_d2_categorical, log_d2_gaussian
 from .target_policy import optimal_target_categorical, optimal_target_gaussian
 
 __all__ = [
+    "ADWINDetector",
+    "CalibrationResult",
+    "PageHinkleyDetector",
+    "StreamingDetector",
+    "episode_returns",
+    "returns_change_test",
     "MIN_EFFECTIVE_SAMPLE_SIZE",
     "NSDSchedule",
     "BootstrapTestResult",

@@ -13,8 +13,8 @@ per-call overhead. :class:`SeedBatchedRunner` trains ``S`` seeds of one
   state-independent scale), one parameter set per seed, evaluated with
   :func:`torch.func.vmap` over the stacked parameters (:func:`torch.func.functional_call`).
   Seed ``s`` starts from the parameters the one-run :func:`make_nsd_trainer` builds for it.
-* **learning**: G(PO)MDP (Eq. 2, :func:`~torchrl_nsd.objectives.gpomdp_weights`, the
-  loss :class:`~torchrl_nsd.objectives.GPOMDPLoss` computes) and one
+* **learning**: G(PO)MDP (Eq. 2, :func:`~torchrl_nsd.objectives.gpomdp_surrogate`, the
+  function :class:`~torchrl_nsd.objectives.GPOMDPLoss` calls) and one
   :class:`torch.optim.Adam` per seed, so each seed has its own moments, step count and
   learning rate, and an alarm resets only that seed's Adam.
 * **detection**: one :class:`~torchrl_nsd.detection.NSDSchedule` per seed runs Algorithm 1's
@@ -59,11 +59,11 @@ from .._trajectories import first_episode_mask
 from .._trajectories import mean_return
 from .._validation import check_seed
 from ..adaptation import OptimizerReset
-from ..collectors.tensor_rollout import _BatchDrift, _split_env
+from ..collectors.rollout import BatchDrift, rollout_steps, split_env
 from ..detection.batch_comparison import change_test_from_distributions
 from ..detection.schedule import NSDSchedule
 from ..estimators import PerDecisionISEstimator
-from ..objectives.gpomdp import gpomdp_weights
+from ..objectives.gpomdp import gpomdp_surrogate
 from .result import RunResult
 from .trainer import NSDConfig, baseline_lr_scheduler, make_env, make_policy, schedule_kwargs
 
@@ -136,7 +136,7 @@ class SeedBatchedRunner:
                 g = torch.Generator()
                 g.set_state(torch.get_rng_state())  # the action noise continues the seed's stream
                 self.noise.append(g)
-        self.base, drifts = _split_env(self.envs[0])
+        self.base, drifts = split_env(self.envs[0])
         self.drift = drifts  # every seed's drift follows the same iteration clock
         actor = self.policies[0]
         self.net = actor.module[0].module  # nn.Sequential(MLP, AddStateIndependentNormalScale)
@@ -193,35 +193,35 @@ class SeedBatchedRunner:
         cfg, base = self.cfg, self.base
         for t in self.drift:
             t.set_clock(self.iteration)
-        drift = _BatchDrift(self.drift)
+        drift = BatchDrift(self.drift)
         n, horizon = cfg.num_envs, cfg.horizon
-        state = torch.stack([env.base_env._initial_state(n) for env in self.envs])  # [S, N, d]
-        out = drift.perturb({"observation": base._observation(state), "state": state})
-        obs, state = out["observation"], out["state"]
+        state = torch.stack([env.base_env.initial_state(n) for env in self.envs])  # [S, N, d]
+        carrier = drift.perturb({"observation": base.observation(state), "state": state})
         act_dim = self.envs[0].full_action_spec[self.envs[0].action_key].shape[-1]
         eps = torch.stack([torch.randn((n, horizon, act_dim), generator=g) for g in self.noise])
-        steps = {k: [] for k in ("observation", "action", "loc", "reward", "done")}
-        scale = None
+        # the scale is the same in every state: computed once per batch
         scale = self._scale(params, (len(self.seeds), n, act_dim)) if self._state_independent_scale else None
-        for t in range(horizon):
+
+        def act(t: int, values: dict) -> None:
             if scale is None:
-                loc, step_scale = self._dist_params(params, obs)
-            else:  # the scale is the same in every state: computed once per batch
-                loc, step_scale = _stacked_forward(self.net[0], params, obs, "0."), scale
-            action = (loc + eps[:, :, t] * step_scale).detach()
-            new_state, reward, terminated = base.dynamics(state, action)
-            nxt = drift.perturb({"observation": base._observation(new_state), "state": new_state, "reward": reward})
-            for key, value in (("observation", obs), ("action", action), ("loc", loc),
-                               ("reward", nxt["reward"]), ("done", terminated)):
+                loc, step_scale = self._dist_params(params, values["observation"])
+            else:
+                loc, step_scale = _stacked_forward(self.net[0], params, values["observation"], "0."), scale
+            values.update(loc=loc, scale=step_scale, action=(loc + eps[:, :, t] * step_scale).detach())
+
+        steps = {k: [] for k in ("observation", "action", "loc", "reward", "done")}
+        # no auto-reset: a terminated trajectory keeps stepping and its later steps are masked
+        for values, out in rollout_steps(base, drift, carrier, act, horizon):
+            for key, value in (("observation", values["observation"]), ("action", values["action"]),
+                               ("loc", values["loc"]), ("reward", out["reward"]), ("done", out["terminated"])):
                 steps[key].append(value)
-            obs, state = nxt["observation"], nxt["state"]
         batch = {k: torch.stack(v, 2) for k, v in steps.items()}  # [S, N, T, ...]
         batch["reward"] = batch["reward"].squeeze(-1)
         done = batch.pop("done").squeeze(-1)
         done[..., -1] = True  # truncated at the horizon
         batch["done"] = done
         batch["mask"] = first_episode_mask(done)  # steps after a termination are padding
-        batch["scale"] = step_scale.unsqueeze(2).expand_as(batch["loc"])
+        batch["scale"] = values["scale"].unsqueeze(2).expand_as(batch["loc"])
         return batch
 
     # -------------------------------------------------------------- detection
@@ -301,9 +301,7 @@ class SeedBatchedRunner:
         The loss of seed ``s`` is ``GPOMDPLoss``'s: ``-(1/N) Σ_j Σ_t w_{j,t} log π(a_{j,t}|s_{j,t})``;
         the seeds' losses are summed (they share no parameter).
         """
-        log_prob, mask = batch["_log_prob_graph"], batch["mask"]
-        weight = gpomdp_weights(batch["reward"], mask, self.cfg.gamma).detach()
-        per_traj = torch.where(mask, -log_prob * weight, torch.zeros_like(log_prob)).sum(-1)
+        per_traj = gpomdp_surrogate(batch["_log_prob_graph"], batch["reward"], batch["mask"], self.cfg.gamma)
         for opt in self.optimizers:
             opt.zero_grad(set_to_none=True)
         per_traj.mean(-1).sum().backward()

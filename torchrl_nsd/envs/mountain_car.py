@@ -135,12 +135,12 @@ class VectorMountainCarEnv(VectorControlEnv):
         """Paper (rllab m/s) to env velocity ratio, :data:`PAPER_VELOCITY_SCALE`."""
         return PAPER_VELOCITY_SCALE
 
-    def _initial_state(self, n: int) -> torch.Tensor:
+    def initial_state(self, n: int) -> torch.Tensor:
         # rllab: the valley floor, x_dot ~ U(-1, 1) m/s (paper units)
         v = self._uniform(-1.0, 1.0, n).mul_(PAPER_VELOCITY_SCALE)
         return torch.stack((torch.full_like(v, VALLEY_FLOOR), v), dim=-1)
 
-    def _observation(self, state: torch.Tensor) -> torch.Tensor:
+    def observation(self, state: torch.Tensor) -> torch.Tensor:
         return torch.cat((state[..., :1], state[..., 1:] / PAPER_VELOCITY_SCALE), dim=-1)
 
     def dynamics(

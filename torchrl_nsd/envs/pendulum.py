@@ -72,7 +72,7 @@ class VectorControlEnv(EnvBase):
 
     Subclasses set the class attributes ``obs_low``/``obs_high`` (observation bounds),
     ``action_low``/``action_high``, ``state_dim``, and implement three pure-tensor
-    functions: :meth:`_initial_state`, :meth:`_observation` and :meth:`dynamics`.
+    functions: :meth:`initial_state`, :meth:`observation` and :meth:`dynamics`.
     ``_reset`` and ``_step`` wrap them in tensordicts; a whole-horizon rollout on plain
     tensors (:class:`~torchrl_nsd.collectors.TensorRolloutCollector`) calls the same
     three functions, so the physics is written once.
@@ -186,11 +186,11 @@ class VectorControlEnv(EnvBase):
         return u * (high - low) + low
 
     # ------------------------------------------------------------ subclasses
-    def _initial_state(self, n: int) -> torch.Tensor:
+    def initial_state(self, n: int) -> torch.Tensor:
         """Samples ``n`` initial states, shape ``[n, state_dim]``."""
         raise NotImplementedError
 
-    def _observation(self, state: torch.Tensor) -> torch.Tensor:
+    def observation(self, state: torch.Tensor) -> torch.Tensor:
         """Maps states ``[N, state_dim]`` to observations (a fresh tensor)."""
         raise NotImplementedError
 
@@ -221,7 +221,7 @@ class VectorControlEnv(EnvBase):
             state = tensordict.get("state", None)
             step_count = tensordict.get("step_count", None)
         if state is None:
-            state = self._initial_state(n)
+            state = self.initial_state(n)
         elif state.shape != (n, self.state_dim):
             raise ValueError(f"state must have shape {(n, self.state_dim)}, got {tuple(state.shape)}")
         else:
@@ -233,7 +233,7 @@ class VectorControlEnv(EnvBase):
         false = torch.zeros((n, 1), dtype=torch.bool, device=self.device)
         return TensorDict._new_unsafe(
             {
-                "observation": self._observation(state),
+                "observation": self.observation(state),
                 "state": state,
                 "step_count": step_count,
                 "done": false,
@@ -249,7 +249,7 @@ class VectorControlEnv(EnvBase):
         state, reward, terminated = self.dynamics(tensordict.get("state"), tensordict.get("action"))
         return self._make_step_output(state, tensordict.get("step_count") + 1, reward, terminated)
 
-    def _truncation(self, step_count: torch.Tensor) -> torch.Tensor:
+    def truncation(self, step_count: torch.Tensor) -> torch.Tensor:
         """``truncated`` flags of the post-step counts ``step_count`` (the horizon is reached)."""
         return step_count >= self.max_steps
 
@@ -261,10 +261,10 @@ class VectorControlEnv(EnvBase):
         terminated: torch.Tensor,
     ) -> TensorDictBase:
         """Packs one transition (``step_count`` already incremented) into the "next" TD."""
-        truncated = self._truncation(step_count)
+        truncated = self.truncation(step_count)
         return TensorDict._new_unsafe(
             {
-                "observation": self._observation(state),
+                "observation": self.observation(state),
                 "state": state,
                 "step_count": step_count,
                 "reward": reward,
@@ -317,12 +317,12 @@ class VectorPendulumEnv(VectorControlEnv):
     action_high = max_torque
     state_dim = 2
 
-    def _initial_state(self, n: int) -> torch.Tensor:
+    def initial_state(self, n: int) -> torch.Tensor:
         th = self._uniform(-math.pi, math.pi, n)
         thdot = self._uniform(-1.0, 1.0, n)
         return torch.stack((th, thdot), dim=-1)
 
-    def _observation(self, state: torch.Tensor) -> torch.Tensor:
+    def observation(self, state: torch.Tensor) -> torch.Tensor:
         th = state[..., :1]
         return torch.cat((th.cos(), th.sin(), state[..., 1:]), dim=-1)
 
