@@ -1,5 +1,7 @@
 """Change detection for NSD-RL: the bootstrap test ``Te`` (Eq. 10), the windowed CUSUM
-(Eq. 25-27) and the Rényi-optimal target policy used for importance sampling (Eq. 14-24).
+(Eq. 25-27), the Rényi-optimal target policy used for importance sampling (Eq. 14-24) and
+the policy distributions they support (Gaussian, squashed Gaussian such as TanhNormal,
+categorical: :func:`check_supported_policy`).
 
 >>> from torchrl_nsd.detection import WindowedCUSUM, arl0, threshold_for_arl0
 >>> threshold_for_arl0(5000, 0.05), arl0(3, 0.05)
@@ -7,7 +9,13 @@
 """
 from __future__ import annotations
 
-from .batch_comparison import ChangeTestResult, change_test, policy_distribution_params
+from .batch_comparison import ChangeTestResult, change_test
+from .policy_support import (
+    SquashingBijection,
+    SupportedPolicy,
+    check_supported_policy,
+    policy_distribution_params,
+)
 from .bootstrap import BootstrapTestResult, bootstrap_mean_test, welch_statistic
 from .cusum import WindowedCUSUM, arl0, expected_delay, threshold_for_arl0
 from .renyi import log_d2_categorical, log_d2_gaussian
@@ -17,7 +25,10 @@ __all__ = [
     "BootstrapTestResult",
     "ChangeTestResult",
     "change_test",
+    "check_supported_policy",
     "policy_distribution_params",
+    "SquashingBijection",
+    "SupportedPolicy",
     "WindowedCUSUM",
     "arl0",
     "bootstrap_mean_test",

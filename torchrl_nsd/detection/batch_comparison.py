@@ -21,6 +21,7 @@ from torch import distributions as D
 
 from .._trajectories import valid_step_mask
 from .bootstrap import bootstrap_mean_test
+from .policy_support import check_same_bijection, policy_distribution_params
 from .target_policy import optimal_target_categorical, optimal_target_gaussian
 
 __all__ = [
@@ -50,40 +51,31 @@ class ChangeTestResult:
         return 1 if self.reject else -1
 
 
-def policy_distribution_params(dist: D.Distribution) -> tuple[str, tuple[torch.Tensor, ...]]:
-    """Return ``("gaussian", (loc, scale))`` or ``("categorical", (probs,))`` of a policy's distribution.
-
-    Supports ``Normal``, ``Independent(Normal)`` (e.g. :class:`torchrl.modules.IndependentNormal`),
-    ``Categorical`` and ``OneHotCategorical``. Squashed distributions (``TanhNormal``) are
-    rejected: π_μ of Section 4.1 is a Gaussian over the action itself.
-    """
-    base = dist
-    while isinstance(base, D.Independent):
-        base = base.base_dist
-    if type(base) is D.Normal or (isinstance(base, D.Normal) and not hasattr(base, "upscale")):
-        return "gaussian", (base.loc, base.scale)
-    if isinstance(base, (D.Categorical, D.OneHotCategorical)):
-        return "categorical", (base.probs,)
-    raise ValueError(
-        f"NSD-RL needs a Gaussian (Normal / IndependentNormal) or categorical policy, got "
-        f"{type(dist).__name__}; squashed or transformed distributions are not supported"
-    )
-
-
 def _evaluate(policy, params, td: TensorDictBase):
     with torch.no_grad(), params.to_module(policy):
         return policy_distribution_params(policy.get_dist(td))
 
 
-def _target_log_prob(kind: str, params: tuple[torch.Tensor, ...], action: torch.Tensor) -> torch.Tensor:
-    if kind == "gaussian":  # in float64: (a - μ)² / σ² overflows float32 for wide policies
-        loc, scale = (x.to(torch.float64) for x in params)
-        action = action.to(torch.float64)
+def _gaussian_log_density(loc, scale, action) -> torch.Tensor:
+    """Elementwise ``log N(action; loc, scale)`` in float64: (a - μ)² / σ² overflows float32
+    for wide policies."""
+    loc, scale = (x.to(torch.float64) for x in (loc, scale))
+    action = action.to(torch.float64)
+    if action.shape != loc.shape and action.shape == loc.shape[:-1]:
+        action = action.unsqueeze(-1)
+    # π_μ's scale is positive by construction: skip the argument checks (the same
+    # arithmetic as with them); NaN actions are caught by the estimator
+    return D.Normal(loc, scale, validate_args=False).log_prob(action)
+
+
+def _target_log_prob(kind: str, params: tuple, action: torch.Tensor) -> torch.Tensor:
+    if kind == "gaussian":
+        return _gaussian_log_density(params[0], params[1], action).sum(-1)
+    if kind == "squashed_gaussian":  # π_μ on the base space, pushed through the shared f
+        loc, scale, bijection = params
         if action.shape != loc.shape and action.shape == loc.shape[:-1]:
             action = action.unsqueeze(-1)
-        # π_μ's scale is positive by construction: skip the argument checks (the same
-        # arithmetic as with them); NaN actions are caught by the estimator
-        return D.Normal(loc, scale, validate_args=False).log_prob(action).sum(-1)
+        return bijection.log_prob(lambda u: _gaussian_log_density(loc, scale, u), action)
     (probs,) = params
     if action.shape == probs.shape:  # one-hot actions
         action = action.argmax(-1)
@@ -123,7 +115,9 @@ def change_test(
     evaluated = []
     for td in (batch_new, batch_old):
         kind, p_new = _evaluate(policy, params_new, td)
-        _, p_old = _evaluate(policy, params_old, td)
+        kind_old, p_old = _evaluate(policy, params_old, td)
+        if kind_old != kind:
+            raise ValueError(f"change_test: the compared policies are of different kinds ({kind}, {kind_old})")
         evaluated.append((p_new, p_old))
     res = change_test_from_distributions(
         kind, evaluated[0], evaluated[1], batch_new, batch_old, estimator=estimator, alpha=alpha,
@@ -183,9 +177,15 @@ def change_test_from_distributions(
     one test per seed): every leading element is an independent test.
 
     Args:
-        kind: ``"gaussian"`` or ``"categorical"`` (:func:`policy_distribution_params`).
+        kind: ``"gaussian"``, ``"squashed_gaussian"`` or ``"categorical"``
+            (:func:`policy_distribution_params`).
         on_new: ``(params of π_{θ_i}, params of π_{θ_{i−k}})`` on the states of ``batch_new``,
-            e.g. ``((loc, scale), (loc, scale))`` of shape ``[..., N, T, d]``.
+            e.g. ``((loc, scale), (loc, scale))`` of shape ``[..., N, T, d]``; for
+            ``"squashed_gaussian"``, ``(loc, scale, bijection)`` of the base Gaussians, with
+            one :class:`~torchrl_nsd.detection.policy_support.SquashingBijection` shared by
+            all four (else ValueError): π_μ and the importance ratios are those of the base
+            Gaussians of ``u = f^{-1}(a)`` (the Jacobians cancel), and the target log-prob
+            carries the same Jacobian term as the stored behaviour log-prob.
         on_old: the same on the states of ``batch_old``.
         batch_new: ``[..., N, T]`` batch of iteration i (actions, behaviour log-probs, rewards, dones).
         batch_old: ``[..., N', T']`` batch of iteration i − k.
@@ -195,10 +195,14 @@ def change_test_from_distributions(
         generator: a ``torch.Generator``, or one per test (see :func:`bootstrap_mean_test`).
         action_key: where the actions are stored.
     """
+    if kind == "squashed_gaussian":  # the Jacobians cancel only for one shared bijection
+        check_same_bijection(*(params[2] for pair in (on_new, on_old) for params in pair))
     estimates, ess = [], []
     for td, (p_new, p_old) in ((batch_new, on_new), (batch_old, on_old)):
         if kind == "gaussian":  # Eq. 14–15, per state
             target = optimal_target_gaussian(p_new[0], p_new[1], p_old[0], p_old[1])
+        elif kind == "squashed_gaussian":  # Eq. 14–15 on the base Gaussians of u = f^{-1}(a)
+            target = (*optimal_target_gaussian(p_new[0], p_new[1], p_old[0], p_old[1]), p_new[2])
         else:  # Eq. 22–24
             target = (optimal_target_categorical(p_new[0], p_old[0]),)
         td = td.copy()
