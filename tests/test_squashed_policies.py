@@ -268,6 +268,27 @@ class TestCheckSupportedPolicy:
         actor = ProbabilisticActor(net, in_keys=["logits"], distribution_class=cls, return_log_prob=True)
         assert check_supported_policy(actor).kind == "categorical"
 
+    def test_masked_categorical_runs_end_to_end(self):
+        """Accepted statically because the test handles it: masked actions get π_μ = 0."""
+        torch.manual_seed(0)
+        net = TensorDictModule(nn.Linear(OBS, 4), in_keys=["observation"], out_keys=["logits"])
+        actor = ProbabilisticActor(net, in_keys={"logits": "logits", "mask": "action_mask"},
+                                   distribution_class=MaskedCategorical, return_log_prob=True)
+        g = torch.Generator().manual_seed(7)
+        mask = torch.rand(N, T, 4, generator=g) > 0.4
+        mask[..., 0] = True
+        td = TensorDict({"observation": torch.randn(N, T, OBS, generator=g), "action_mask": mask}, [N, T])
+        with torch.no_grad():
+            actor(td)
+        done = torch.zeros(N, T, 1, dtype=torch.bool)
+        td["next"] = TensorDict({"reward": torch.randn(N, T, 1, generator=g), "done": done}, [N, T])
+        p = _params(actor)
+        res = _run(actor, td, p, td, p)
+        assert res.ess_new == pytest.approx(N) and res.estimate_new == pytest.approx(
+            float(td["next", "reward"].sum((-2, -1)).mean()), rel=1e-5)
+        q = _perturbed(p, g, 0.3)
+        assert math.isfinite(_run(actor, td, q, td, p).estimate_new)
+
     @pytest.mark.parametrize("cls, match", [
         (TruncatedNormal, "TruncatedNormal.*use TanhNormal"),
         (Delta, "Delta.*deterministic.*IndependentNormal or TanhNormal"),

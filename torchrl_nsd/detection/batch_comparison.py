@@ -6,7 +6,8 @@ Given the batch ``D_i`` collected by π_{θ_i} and the batch ``D_{i−k}`` colle
 1. evaluates both policies on the states of both batches (no environment interaction:
    "the missing parametrizations can be computed straightforwardly", Section 4);
 2. builds the Rényi-optimal target π_μ for every state (Eq. 14; Gaussian: Section 4.1,
-   categorical/Gibbs: Eq. 22–24);
+   categorical/Gibbs: Eq. 22–24; squashed Gaussians such as ``TanhNormal``: Section 4.1 on
+   the base Gaussian of ``u = f^{-1}(a)``, see :mod:`~torchrl_nsd.detection.policy_support`);
 3. computes the per-decision IS estimates of the undiscounted return of π_μ from each
    batch (Eq. 5–7);
 4. compares them with the bootstrap test of Efron & Tibshirani (Eq. 10).
@@ -100,7 +101,9 @@ def change_test(
     """Te of Eq. 10 between ``batch_new`` (collected with ``params_new``) and ``batch_old``.
 
     Args:
-        policy: a probabilistic actor exposing ``get_dist(td)`` (e.g. ``ProbabilisticActor``).
+        policy: a probabilistic actor exposing ``get_dist(td)`` (e.g. ``ProbabilisticActor``)
+            with a Gaussian, squashed Gaussian or categorical distribution
+            (:func:`~torchrl_nsd.detection.check_supported_policy`).
         batch_new: ``[N, T]`` batch of iteration i.
         params_new: parameters of π_{θ_i} (``TensorDict.from_module(policy)``).
         batch_old: ``[N', T']`` batch of iteration i − k.
