@@ -445,3 +445,53 @@ class TestDriftClockHook:
         trainer.train()
         assert seen == [[ramp(i)] for i in range(8)]  # batch i is collected at clock i
         assert transform.clock == 8
+
+
+class TestStaleClock:
+    """A drift whose iteration clock never moves is impossible to miss."""
+
+    def test_forgotten_clock_hook_warns_once(self):
+        import warnings
+
+        from torchrl.envs import TransformedEnv
+
+        from torchrl_nsd.envs import ClampedRamp, DriftTransform, VectorPendulumEnv
+
+        drift = DriftTransform(ClampedRamp(onset=3, slope=0.2, duration=5), index=2, stale_after=50)
+        env = TransformedEnv(VectorPendulumEnv(num_envs=2, max_steps=20, seed=0), drift)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            env.rollout(40, break_when_any_done=False)
+            env.rollout(40, break_when_any_done=False)
+        stale = [w for w in caught if "never moves" in str(w.message)]
+        assert len(stale) == 1 and "DriftClockHook" in str(stale[0].message)
+
+    def test_no_warning_when_the_clock_moves(self):
+        import warnings
+
+        from torchrl.envs import TransformedEnv
+
+        from torchrl_nsd.envs import ClampedRamp, DriftTransform, VectorPendulumEnv
+
+        drift = DriftTransform(ClampedRamp(onset=3, slope=0.2, duration=5), index=2, stale_after=50)
+        env = TransformedEnv(VectorPendulumEnv(num_envs=2, max_steps=20, seed=0), drift)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            for _ in range(5):
+                env.rollout(40, break_when_any_done=False)
+                drift.step_clock()
+
+    def test_fast_collector_counts_its_steps(self):
+        import pytest
+
+        from torchrl.envs import TransformedEnv
+
+        from torchrl_nsd import make_policy
+        from torchrl_nsd.collectors import TensorRolloutCollector
+        from torchrl_nsd.envs import DriftTransform, Step, VectorPendulumEnv
+
+        drift = DriftTransform(Step(onset=2, magnitude=1.0), index=2, stale_after=30)
+        env = TransformedEnv(VectorPendulumEnv(num_envs=2, max_steps=10, seed=0), drift)
+        collector = TensorRolloutCollector(env, make_policy(env), frames_per_batch=20, total_frames=80)
+        with pytest.warns(UserWarning, match="never moves"):
+            list(collector)

@@ -11,6 +11,7 @@ from __future__ import annotations
 from .adaptation import OptimizerReset, reset_optimizer
 from .detection import (
     NSDSchedule,
+    check_supported_policy,
     BootstrapTestResult,
     ChangeTestResult,
     WindowedCUSUM,
@@ -72,6 +73,7 @@ __all__ = [
     "attach_nsd",
     "bootstrap_mean_test",
     "change_test",
+    "check_supported_policy",
     "expected_delay",
     "log_d2_categorical",
     "log_d2_gaussian",

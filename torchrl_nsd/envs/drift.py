@@ -16,6 +16,7 @@ reward function.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+import warnings
 from numbers import Integral
 from typing import Any
 
@@ -145,6 +146,9 @@ class DriftTransform(Transform):
         clock: ``"iteration"``, ``"steps"`` or ``"episodes"``. Default: ``"iteration"``.
         drift_key: key of the ground-truth drift entry. Default: ``"drift"``.
         scale: multiplier of the schedule (finite real). Default: ``1.0``.
+        stale_after: with an ``"iteration"`` clock, warn once (``UserWarning``) after this
+            many env steps during which nothing advanced the clock (a forgotten
+            :class:`DriftClockHook`); ``None``: never. Default: ``10_000``.
 
     Examples:
         >>> from torchrl.envs import GymEnv, TransformedEnv
@@ -169,6 +173,7 @@ class DriftTransform(Transform):
         clock: str = "iteration",
         drift_key: NestedKey = "drift",
         scale: float = 1.0,
+        stale_after: int | None = 10_000,
     ):
         if not callable(schedule):
             raise ValueError(f"schedule must be callable, got {type(schedule).__name__}")
@@ -186,6 +191,11 @@ class DriftTransform(Transform):
         self.register_buffer("_clock", torch.zeros((), dtype=torch.int64))
         # "episodes" clock: whether an episode has started at the current clock value
         self.register_buffer("_episode_started", torch.zeros((), dtype=torch.bool))
+        if stale_after is not None:
+            stale_after = check_positive_int("stale_after", stale_after)
+        self.stale_after = stale_after
+        self._steps_at_clock = 0  # env steps since the "iteration" clock last moved
+        self._stale_warned = False
 
     @property
     def clock(self) -> int:
@@ -200,6 +210,7 @@ class DriftTransform(Transform):
         """
         self._clock.fill_(check_positive_int("value", value, minimum=0))
         self._episode_started.fill_(False)
+        self._steps_at_clock = 0
 
     def step_clock(self, n: int = 1) -> None:
         """Advances the clock by ``n`` ticks (the learning iteration, for ``"iteration"``).
@@ -207,7 +218,30 @@ class DriftTransform(Transform):
         Args:
             n: number of ticks (integer ``>= 0``). Default: ``1``.
         """
-        self._clock.add_(check_positive_int("n", n, minimum=0))
+        if check_positive_int("n", n, minimum=0):
+            self._clock.add_(n)
+            self._steps_at_clock = 0
+
+    def note_steps(self, n: int = 1) -> None:
+        """Counts ``n`` env steps; warns once when an ``"iteration"`` clock sits still for ``stale_after``.
+
+        A clock that nobody advances is a drift that never happens: nothing else would say so.
+        ``env.step`` calls it; so do the library's fast rollouts.
+        """
+        if self.clock_type != "iteration" or self.stale_after is None or self._stale_warned:
+            return
+        self._steps_at_clock += n
+        if self._steps_at_clock >= self.stale_after:
+            self._stale_warned = True
+            warnings.warn(
+                f"DriftTransform(clock='iteration') stepped the env {self._steps_at_clock} times at clock "
+                f"{self.clock} and nothing advanced its clock, so its schedule never moves (the drift "
+                "never happens). Register DriftClockHook(transform).register(trainer) (attach_nsd does), "
+                "or call transform.step_clock() once per collected batch in a plain loop; "
+                "stale_after=None silences this.",
+                UserWarning,
+                stacklevel=2,
+            )
 
     def current_drift(self) -> torch.Tensor:
         """``scale * schedule(clock)`` as a 0-d float32 tensor."""
@@ -242,6 +276,7 @@ class DriftTransform(Transform):
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         if self.clock_type == "steps":
             self._clock.add_(1)
+        self.note_steps(1)
         return self._call(next_tensordict)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:

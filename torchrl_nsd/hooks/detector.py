@@ -18,27 +18,19 @@ from collections.abc import Callable, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import ProbabilisticTensorDictModule
 from torchrl.trainers import TrainerHookBase
 
 from .._trajectories import batch_mean_return
 from .._validation import check_key, check_positive_int, check_probability, check_seed
 from ..adaptation import OptimizerReset
 from ..detection.batch_comparison import change_test
+from ..detection.policy_support import check_supported_policy
 from ..detection.schedule import NSDSchedule
 from ..estimators import PerDecisionISEstimator
 
 __all__ = ["NonStationarityDetector"]
 
 logger = logging.getLogger(__name__)
-
-
-def _behaviour_log_prob_key(policy):
-    """The key where a probabilistic actor writes the log-probability of its actions, if it does."""
-    for module in policy.modules():
-        if isinstance(module, ProbabilisticTensorDictModule) and module.return_log_prob:
-            return module.log_prob_key
-    return None
 
 
 def _as_tensordict(value, batch_size) -> TensorDictBase:
@@ -58,8 +50,10 @@ class NonStationarityDetector(TrainerHookBase):
     """PG-NSD-RL's change detector and adaptation (Algorithm 1) as a trainer hook.
 
     Args:
-        policy: the probabilistic actor being trained (``ProbabilisticActor`` with a
-            Gaussian or categorical distribution and ``return_log_prob=True``).
+        policy: the probabilistic actor being trained (``ProbabilisticActor`` with
+            ``return_log_prob=True`` and a Normal/IndependentNormal, TanhNormal or
+            categorical distribution; anything else is refused here, see
+            :func:`~torchrl_nsd.detection.check_supported_policy`).
         window: k, the distance between the compared iterations (windows are 2k long).
         alpha: level α of each bootstrap test.
         threshold: CUSUM threshold K (alarm when m_i ≥ K, Eq. 26). Mutually exclusive
@@ -133,11 +127,8 @@ class NonStationarityDetector(TrainerHookBase):
     ) -> None:
         if not hasattr(policy, "get_dist"):
             raise ValueError("policy must be a probabilistic actor exposing get_dist(), e.g. ProbabilisticActor")
-        lp_key = _behaviour_log_prob_key(policy)
-        if lp_key is None:
-            raise ValueError(
-                "policy must store the behaviour log-probability: build it with return_log_prob=True"
-            )
+        # refuse, now rather than at the first test, a policy the change test cannot handle
+        lp_key = check_supported_policy(policy).log_prob_key
         alpha = check_probability("alpha", alpha)
         if isinstance(on_detection, str) or not isinstance(on_detection, Sequence):
             raise ValueError(f"on_detection must be a list of callables, got {on_detection!r}")
@@ -146,6 +137,11 @@ class NonStationarityDetector(TrainerHookBase):
                 raise ValueError(f"on_detection entries must be callable, got {cb!r}")
         if estimator is not None and not isinstance(estimator, PerDecisionISEstimator):
             raise ValueError(f"estimator must be a PerDecisionISEstimator, got {type(estimator).__name__}")
+        if estimator is not None and estimator.behaviour_log_prob_key != lp_key:
+            raise ValueError(
+                f"the estimator reads the behaviour log-probability from {estimator.behaviour_log_prob_key!r}, "
+                f"but the policy writes it to {lp_key!r}"
+            )
         if adaptation is None:
             adaptation = OptimizerReset(regime_lr=regime_lr, adapt_lr=adapt_lr, params=list(policy.parameters()))
         elif not all(callable(getattr(adaptation, m, None)) for m in ("on_arm", "on_alarm")):
