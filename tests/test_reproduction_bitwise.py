@@ -28,7 +28,7 @@ def _stored(scenario: str, algorithm: str) -> dict[int, dict]:
 @pytest.mark.slow
 @pytest.mark.parametrize("algorithm", ["nsd_rl", "gpomdp"])
 def test_stored_pendulum_seeds_are_recomputed_bitwise(algorithm):
-    scenario, seeds = "pendulum-e0.2-c20-i200", [0, 3]
+    scenario, seeds = "pendulum-e0.2-c20-i200", [3]  # a seed alone equals the seed in a batch
     stored = _stored(scenario, algorithm)
     cfg = SweepSpec(scenarios=[scenario], seeds=seeds, algorithms=[algorithm]).runs()[0].config
     onset = cfg.drift_onset

@@ -147,6 +147,16 @@ def test_a_seed_does_not_depend_on_its_batch_mates():
     assert three[0].returns != three[1].returns
 
 
+@pytest.mark.slow
+def test_a_seed_alone_equals_the_seed_in_a_batch_at_paper_size():
+    # at N = 100, T = 200 a lone seed used to drift from the batched one at iteration 13
+    cfg = NSDConfig(num_envs=100, horizon=200, progress_bar=False, iterations=16, drift_onset=300)
+    alone = SeedBatchedRunner(cfg, seeds=[3]).run()
+    pair = SeedBatchedRunner(cfg, seeds=[0, 3]).run()
+    assert len(alone) == 1 and alone[0].config["seed"] == 3
+    assert alone[0].returns == pair[1].returns  # bitwise
+
+
 def test_an_alarm_resets_only_that_seeds_adam():
     cfg = NSDConfig(**SMALL, iterations=12, activation=0, window=2, threshold=1, alpha=0.5, drift_onset=1,
                         drift_slope=2.0)

@@ -122,6 +122,13 @@ class SeedBatchedRunner:
             raise ValueError(f"seeds must be a non-empty list of distinct seeds, got {seeds!r}")
         if cfg.checkpoint_path is not None:
             raise ValueError("SeedBatchedRunner does not take checkpoint_path; use make_nsd_trainer")
+        # a single seed trains beside a shadow copy of itself (its results are dropped): with one
+        # seed the batched kernels (GEMMs, reductions) take other paths with other roundings, and
+        # a seed's numbers must not depend on how many seeds share its batch (measured: a seed
+        # alone drifted from the same seed in a batch of 2 or 50 from iteration 13 on)
+        self.num_seeds = len(seeds)
+        if len(seeds) == 1:
+            seeds = seeds * 2
         self.cfg, self.seeds, self.progress = cfg, seeds, bool(progress)
         self.configs = [dataclasses.replace(cfg, seed=s, progress_bar=False) for s in seeds]
         self.envs, self.policies, self.optimizers, self.noise = [], [], [], []
@@ -329,10 +336,10 @@ class SeedBatchedRunner:
             torch.set_num_threads(self.cfg.num_threads)
         start = time.perf_counter()
         for _ in tqdm(range(self.iteration, self.cfg.iterations), disable=not self.progress,
-                      desc=f"{len(self.seeds)} seeds", unit="it"):
+                      desc=f"{self.num_seeds} seeds", unit="it"):
             self.step()
-        seconds = (time.perf_counter() - start) / len(self.seeds)  # each seed's share
+        seconds = (time.perf_counter() - start) / self.num_seeds  # each seed's share
         return [
             RunResult.of(c, self.returns[j], sched.detections if sched is not None else [], seconds)
             for j, (c, sched) in enumerate(zip(self.configs, self.schedules))
-        ]
+        ][: self.num_seeds]
