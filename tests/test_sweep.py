@@ -14,7 +14,12 @@ from torchrl_nsd.experiments import _executors, sweep
 from torchrl_nsd.experiments.aggregate import figure1_panels, format_table4, table4_rows, write_summary_csv
 from torchrl_nsd.experiments.single_run import RunResult, classify_detection
 from torchrl_nsd.experiments.reproduce import reproduce
-from torchrl_nsd.experiments.stats import mean_confidence_band, student_t_cdf, student_t_ppf
+from torchrl_nsd.experiments.stats import (
+    mean_confidence_band,
+    regularized_incomplete_beta,
+    student_t_cdf,
+    student_t_ppf,
+)
 from torchrl_nsd.experiments.sweep import (
     NON_RESULT_FIELDS,
     PAPER_SCENARIOS,
@@ -275,6 +280,21 @@ class TestStudentT:
         expected = stats.t.ppf(p, df)
         assert student_t_ppf(p, df) == pytest.approx(expected, rel=1e-10, abs=1e-12)
         assert student_t_cdf(expected, df) == pytest.approx(p, rel=1e-9)
+
+    @pytest.mark.parametrize("p, df, textbook", [
+        (0.95, 9, 1.833113), (0.975, 9, 2.262157), (0.975, 1, 12.706205), (0.995, 30, 2.749996),
+        (0.9, 4, 1.533206),
+    ])
+    def test_textbook_quantiles(self, p, df, textbook):
+        assert student_t_ppf(p, df) == pytest.approx(textbook, abs=5e-7)
+        assert student_t_ppf(1 - p, df) == pytest.approx(-textbook, abs=5e-7)
+
+    @pytest.mark.parametrize("a, b, x", [(2.0, 3.0, 0.4), (0.5, 0.5, 0.3), (300.0, 40.0, 0.9), (4.5, 0.5, 1.0)])
+    def test_incomplete_beta_matches_scipy(self, a, b, x):
+        special = pytest.importorskip("scipy.special")
+        assert regularized_incomplete_beta(a, b, x) == pytest.approx(special.betainc(a, b, x), rel=1e-12)
+        with pytest.raises(ValueError):
+            regularized_incomplete_beta(a, b, 1.5)
 
     def test_band_matches_scipy_interval(self):
         stats = pytest.importorskip("scipy.stats")
