@@ -40,6 +40,14 @@ def _add_tables(sub):
     p.add_argument("--tests", type=int, default=100, help="tests per repetition")
     p.add_argument("--num-resamples", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--size-vs-n", action="store_true",
+                   help="instead of the tables: the type I error of each Table 2 row against the batch size N")
+    p.add_argument("--sizes", type=int, nargs="+", default=None, metavar="N",
+                   help="--size-vs-n: batch sizes (default 10 30 100 300 1000 3000 10000)")
+    p.add_argument("--size-tests", type=int, default=None,
+                   help="--size-vs-n: tests per estimate (default 2000 up to N = 500, then 10^6 / N, at least 100)")
+    p.add_argument("--out", default="docs/guess_a_number", help="--size-vs-n: folder for size_vs_n.{csv,md,png}")
+    p.add_argument("--no-progress", action="store_true")
 
 
 def _add_reproduce(sub):
@@ -135,8 +143,37 @@ def _detect(args) -> int:
     return 0
 
 
+def _size_vs_n(args) -> int:
+    import shlex
+    import time
+
+    from .experiments import guess_a_number as gn
+
+    start = time.perf_counter()
+    points = gn.size_versus_n(
+        args.sizes or gn.SIZE_VS_N_SAMPLES, num_tests=args.size_tests or gn.default_num_tests,
+        num_resamples=args.num_resamples, seed=args.seed, progress=not args.no_progress,
+    )
+    seconds = time.perf_counter() - start
+    command = f"torchrl-nsd tables --size-vs-n --out {shlex.quote(args.out)}"
+    command += f" --sizes {' '.join(map(str, args.sizes))}" if args.sizes else ""
+    command += f" --size-tests {args.size_tests}" if args.size_tests else ""
+    command += f" --num-resamples {args.num_resamples}" if args.num_resamples != 1000 else ""
+    command += f" --seed {args.seed}" if args.seed else ""
+    note = f"`{command}`: B = {args.num_resamples}, seed {args.seed}, {seconds:.0f} s wall time."
+    files = gn.write_size_versus_n(points, args.out, note=note)
+    print(gn.format_size_versus_n(points))
+    print(f"\n{note}")
+    for path in files.values():
+        print(f"wrote {path}")
+    return 0
+
+
 def _tables(args) -> int:
     import torch
+
+    if args.size_vs_n:
+        return _size_vs_n(args)
 
     from .experiments.guess_a_number import format_table1, format_table2, reproduce_table1, reproduce_table2
 
