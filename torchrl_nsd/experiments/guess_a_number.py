@@ -432,7 +432,7 @@ def format_size_versus_n(points: Sequence[SizePoint]) -> str:
 
     Examples:
         >>> pts = size_versus_n([10], [(1.0, 13.0)], num_tests=20, num_resamples=50)
-        >>> print(format_size_versus_n(pts).splitlines()[0])
+        >>> print(format_size_versus_n(pts).splitlines()[2])
         | π_{θ_{i−k}} | Eq. 9 | paper | N = 10 |
     """
     rows = _by_row(points)
