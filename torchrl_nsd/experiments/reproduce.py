@@ -2,6 +2,9 @@
 and a CSV summary next to the per-run JSON files (``torchrl-nsd reproduce``)."""
 from __future__ import annotations
 
+import json
+import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,13 +22,22 @@ class Reproduction:
         outcome: the sweep (runs, results, executed / skipped counts, errors).
         table4: Table 4's rows.
         table4_markdown: Table 4 as Markdown, with the paper's numbers alongside.
-        files: ``"table4"``, ``"summary"`` and ``"runs"`` paths, and ``"figure1"`` (a list of PNGs).
+        files: ``"table4"``, ``"summary"``, ``"timing"`` (wall time, workers, cores, load
+            average, in ``timing.json``) and ``"runs"`` paths, and ``"figure1"`` (a list of PNGs).
     """
 
     outcome: SweepOutcome
     table4: list[Table4Row]
     table4_markdown: str
     files: dict
+
+
+def _load_average() -> list[float] | None:
+    """The 1, 5 and 15 minute load averages (``None`` where the OS has none)."""
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except (AttributeError, OSError):
+        return None
 
 
 def _title(spec: SweepSpec) -> str:
@@ -62,11 +74,30 @@ def reproduce(
         ...     iterations=3, num_envs=4, horizon=5, drift_onset=1, activation=0, num_resamples=10))
         >>> with tempfile.TemporaryDirectory() as d:
         ...     rep = reproduce(spec, d, workers=0, progress=False, plots=False)
+        ...     timing = json.loads(rep.files["timing"].read_text())
         >>> rep.outcome.executed, rep.table4[0].runs, "paper DD" in rep.table4_markdown
         (2, 1, True)
+        >>> timing["executed_runs"], timing["workers"], timing["cpu_count"] == os.cpu_count()
+        (2, 0, True)
     """
     out = Path(out_dir)
+    load_before, start = _load_average(), time.time()
     outcome = run_sweep(spec, out, workers=workers, backend=backend, address=address, progress=progress)
+    timing = {
+        "wall_seconds": round(time.time() - start, 1),
+        "executed_runs": outcome.executed,
+        "skipped_runs": outcome.skipped,
+        "workers": workers if workers is not None else os.cpu_count(),
+        "backend": backend,
+        "cpu_count": os.cpu_count(),
+        "load_average_before": load_before,
+        "load_average_after": _load_average(),
+        "engine": spec.engine,
+        "seeds_per_task": spec.seeds_per_task,
+        "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "timing.json").write_text(json.dumps(timing, indent=2) + "\n")
     rows = table4_rows(outcome.runs, outcome.results)
     markdown = format_table4(rows, title=_title(spec))
     table_path = out / "table4.md"
@@ -75,6 +106,7 @@ def reproduce(
         "runs": outcome.run_dir,
         "summary": write_summary_csv(outcome.runs, outcome.results, out / "summary.csv"),
         "table4": table_path,
+        "timing": out / "timing.json",
         "figure1": [],
     }
     if plots:
