@@ -103,3 +103,30 @@ def run_change_test():
 
     return run
 
+
+# --------------------------------------------------------------------------------- sweeps
+# a few seconds a run: 4 trajectories of 10 steps, 6 iterations, detector armed at 0, drift at 3
+_TINY_SWEEP = dict(iterations=6, num_envs=4, horizon=10, drift_onset=3, activation=0, num_resamples=20)
+
+
+@pytest.fixture(scope="session")
+def tiny_spec():
+    """``spec(**kw)``: the tiny SweepSpec, scenario pendulum-e0.2-c20-i300, 2 seeds, the trainer
+    engine, ``overrides`` a few seconds of training a run (``spec().overrides``); ``kw`` replaces any."""
+    from torchrl_nsd.experiments.sweep import SweepSpec
+
+    def spec(**kw):
+        return SweepSpec(**{"scenarios": ["pendulum-e0.2-c20-i300"], "seeds": 2, "overrides": dict(_TINY_SWEEP),
+                            "engine": "trainer", **kw})
+
+    return spec
+
+
+@pytest.fixture(scope="session")
+def pool_sweep(tmp_path_factory, tiny_spec):
+    """The tiny sweep, run once on 2 spawned worker processes: ``(output folder, SweepOutcome)``."""
+    from torchrl_nsd.experiments.sweep import run_sweep
+
+    out = tmp_path_factory.mktemp("pool_sweep")
+    outcome = run_sweep(tiny_spec(), out, workers=2, progress=False)
+    return out, outcome

@@ -1,25 +1,15 @@
-"""The Table 4 / Figure 1 sweep: configurations, hashing, resumable execution, aggregation, plots."""
+"""The Table 4 / Figure 1 sweep (experiments/sweep.py): configurations, hashing, resumable execution,
+the batched engine. Aggregation and plots: tests/test_aggregate.py; statistics: tests/test_stats.py."""
 from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 
-import numpy as np
 import pytest
 
-from torchrl_nsd.cli import main
 from torchrl_nsd.experiments import _executors, sweep
-from torchrl_nsd.experiments.aggregate import figure1_panels, format_table4, table4_rows, write_summary_csv
 from torchrl_nsd.experiments.single_run import RunResult, classify_detection
-from torchrl_nsd.experiments.reproduce import reproduce
-from torchrl_nsd.experiments.stats import (
-    mean_confidence_band,
-    regularized_incomplete_beta,
-    student_t_cdf,
-    student_t_ppf,
-)
 from torchrl_nsd.experiments.sweep import (
     NON_RESULT_FIELDS,
     PAPER_SCENARIOS,
@@ -30,14 +20,7 @@ from torchrl_nsd.experiments.sweep import (
 )
 from torchrl_nsd.engines.trainer import NSDConfig
 
-A = "pendulum-e0.2-c20-i300"
 MC = "mountain_car-e0.09-c15-i100"
-# a few seconds for the whole file: 4 trajectories of 10 steps, 6 iterations, detector armed at 0
-TINY = dict(iterations=6, num_envs=4, horizon=10, drift_onset=3, activation=0, num_resamples=20)
-
-
-def tiny_spec(**kw) -> SweepSpec:
-    return SweepSpec(**{"scenarios": [A], "seeds": 2, "overrides": dict(TINY), "engine": "trainer", **kw})
 
 
 def _strip(result: RunResult) -> dict:
@@ -142,27 +125,19 @@ class TestAtomicWrite:
         assert load_run(tmp_path / "x.json") is None and load_run(tmp_path / "missing.json") is None
 
 
-@pytest.fixture(scope="module")
-def pool_sweep(tmp_path_factory):
-    """The tiny sweep, run once on 2 spawned worker processes."""
-    out = tmp_path_factory.mktemp("pool_sweep")
-    outcome = run_sweep(tiny_spec(), out, workers=2, progress=False)
-    return out, outcome
-
-
 class TestExecution:
-    def test_pool_sweep_writes_one_file_per_run(self, pool_sweep):
+    def test_pool_sweep_writes_one_file_per_run(self, tiny_spec, pool_sweep):
         out, outcome = pool_sweep
         assert (outcome.executed, outcome.skipped, outcome.errors) == (4, 0, {})
         files = sorted(p.name for p in (out / "runs").iterdir())
         assert files == sorted(f"{r.key}.json" for r in outcome.runs)
         record = json.loads((out / "runs" / files[0]).read_text())
-        assert record["fingerprint"]["config"]["iterations"] == TINY["iterations"]
+        assert record["fingerprint"]["config"]["iterations"] == tiny_spec().overrides["iterations"]
         for run, res in zip(outcome.runs, outcome.results):
-            assert len(res.returns) == TINY["iterations"] and res.config["seed"] == run.seed
+            assert len(res.returns) == tiny_spec().overrides["iterations"] and res.config["seed"] == run.seed
             assert res.outcome == classify_detection(res.first_detection, 3, 6)[0]
 
-    def test_rerun_does_no_work(self, pool_sweep, monkeypatch):
+    def test_rerun_does_no_work(self, tiny_spec, pool_sweep, monkeypatch):
         out, first = pool_sweep
         calls = []
         monkeypatch.setattr(sweep, "execute_run", lambda cfg: calls.append(cfg))
@@ -170,7 +145,7 @@ class TestExecution:
         assert calls == [] and (again.executed, again.skipped) == (0, 4)
         assert [_strip(a) for a in again.results] == [_strip(b) for b in first.results]
 
-    def test_resume_recomputes_only_missing_runs_identically(self, pool_sweep, tmp_path):
+    def test_resume_recomputes_only_missing_runs_identically(self, tiny_spec, pool_sweep, tmp_path):
         out, first = pool_sweep
         (tmp_path / "runs").mkdir()
         for run in first.runs[1:]:
@@ -179,15 +154,15 @@ class TestExecution:
         assert (resumed.executed, resumed.skipped) == (1, 3)
         assert [_strip(a) for a in resumed.results] == [_strip(b) for b in first.results]
 
-    def test_changed_parameter_is_not_reused(self, pool_sweep, monkeypatch):
+    def test_changed_parameter_is_not_reused(self, tiny_spec, pool_sweep, monkeypatch):
         out, _ = pool_sweep
         calls = []
         monkeypatch.setattr(sweep, "execute_run", lambda cfg: calls.append(cfg) or _real_execute_run(cfg))
-        spec = tiny_spec(seeds=[0], algorithms=["gpomdp"], overrides={**TINY, "lr": 0.004})
+        spec = tiny_spec(seeds=[0], algorithms=["gpomdp"], overrides={**tiny_spec().overrides, "lr": 0.004})
         res = run_sweep(spec, out, workers=0, progress=False)
         assert res.executed == 1 and [c.lr for c in calls] == [0.004]
 
-    def test_interruption_and_failures_lose_only_the_runs_in_flight(self, tmp_path, monkeypatch):
+    def test_interruption_and_failures_lose_only_the_runs_in_flight(self, tiny_spec, tmp_path, monkeypatch):
         seen = []
 
         def flaky(cfg):
@@ -207,7 +182,7 @@ class TestExecution:
         res = run_sweep(tiny_spec(algorithms=["gpomdp"], seeds=4), tmp_path, workers=0, progress=False)
         assert (res.executed, res.skipped, res.errors) == (3, 1, {})
 
-    def test_failed_run_is_reported_not_written(self, tmp_path, monkeypatch):
+    def test_failed_run_is_reported_not_written(self, tiny_spec, tmp_path, monkeypatch):
         def fail_seed_1(cfg):
             if cfg.seed == 1:
                 raise RuntimeError("diverged")
@@ -227,135 +202,10 @@ class TestExecution:
 _real_execute_run = sweep.execute_run
 
 
-def _result(det, onset=300, iterations=500, returns=(0.0,)):
-    outcome, delay = classify_detection(det, onset, iterations)
-    cfg = {"drift_onset": onset, "drift_duration": 20, "iterations": iterations}
-    return RunResult(cfg, list(returns), [] if det is None else [det], det, outcome, delay, 0.0)
-
-
-class TestTable4:
-    def test_definitions(self):
-        runs = SweepSpec(scenarios=[A, MC], seeds=5, algorithms=["nsd_rl"]).runs()
-        pend = [_result(d) for d in (299, 303, 305, None, 308)]  # FP (î < i*), TP 3, TP 5, FN, TP 8
-        mc = [_result(d, 100, 300) for d in (104, 104, 104, 100, None)]
-        rows = table4_rows(runs, pend + mc)
-        assert [r.scenario for r in rows] == [A, MC]
-        assert (rows[0].runs, rows[0].fpr, rows[0].fnr) == (5, 0.2, 0.2)
-        assert rows[0].dd == pytest.approx(16 / 3) and rows[0].dd_std == pytest.approx(np.std([3, 5, 8], ddof=1))
-        assert (rows[1].fpr, rows[1].fnr, rows[1].dd) == (0.0, 0.2, 3.0) and rows[1].onset == 100
-
-    def test_baseline_runs_and_missing_results_are_left_out(self):
-        runs = SweepSpec(scenarios=[A], seeds=2).runs()  # nsd_rl 0, 1, gpomdp 0, 1
-        rows = table4_rows(runs, [_result(304), None, _result(None), _result(None)])
-        assert (rows[0].runs, rows[0].fnr, rows[0].dd) == (1, 0.0, 4.0) and math.isnan(rows[0].dd_std)
-
-    def test_last_iteration_is_a_correct_detection(self):
-        assert classify_detection(499, 300, 500) == ("true_positive", 199)
-        assert classify_detection(None, 300, 500)[0] == "false_negative"
-
-    def test_markdown_has_ours_and_the_papers(self):
-        runs = SweepSpec(scenarios=["pendulum-e0.2-c10-i300", A], seeds=1, algorithms=["nsd_rl"]).runs()
-        text = format_table4(table4_rows(runs, [_result(None), _result(302)]), title="T")
-        lines = text.strip().splitlines()
-        assert lines[0] == "**T**" and "paper DD std" in lines[2]
-        assert lines[-2].endswith("| n/r | n/r | n/r | n/r |")
-        assert "| e = 0.2, c = 20 | 300 | Pendulum-v0 | 1 | 0 | 0 | 2 | — | 0 | 0 | 4.26 | 0.955 |" in text
-
-    def test_summary_csv(self, tmp_path):
-        runs = SweepSpec(scenarios=[A], seeds=1).runs()
-        path = write_summary_csv(runs, [_result(302, returns=[1.0] * 400), None], tmp_path / "s.csv")
-        lines = path.read_text().splitlines()
-        assert len(lines) == 3 and "true_positive" in lines[1] and "missing" in lines[2]
-
-
-class TestStudentT:
-    @pytest.mark.parametrize("df", [0.5, 1, 2, 3, 4.5, 9, 49, 200, 1e5])
-    @pytest.mark.parametrize("p", [1e-9, 0.001, 0.05, 0.3, 0.5, 0.7, 0.9, 0.95, 0.975, 0.999, 1 - 1e-9])
-    def test_quantile_and_cdf_match_scipy(self, df, p):
-        stats = pytest.importorskip("scipy.stats")
-        expected = stats.t.ppf(p, df)
-        assert student_t_ppf(p, df) == pytest.approx(expected, rel=1e-10, abs=1e-12)
-        assert student_t_cdf(expected, df) == pytest.approx(p, rel=1e-9)
-
-    @pytest.mark.parametrize("p, df, textbook", [
-        (0.95, 9, 1.833113), (0.975, 9, 2.262157), (0.975, 1, 12.706205), (0.995, 30, 2.749996),
-        (0.9, 4, 1.533206),
-    ])
-    def test_textbook_quantiles(self, p, df, textbook):
-        assert student_t_ppf(p, df) == pytest.approx(textbook, abs=5e-7)
-        assert student_t_ppf(1 - p, df) == pytest.approx(-textbook, abs=5e-7)
-
-    @pytest.mark.parametrize("a, b, x", [(2.0, 3.0, 0.4), (0.5, 0.5, 0.3), (300.0, 40.0, 0.9), (4.5, 0.5, 1.0)])
-    def test_incomplete_beta_matches_scipy(self, a, b, x):
-        special = pytest.importorskip("scipy.special")
-        assert regularized_incomplete_beta(a, b, x) == pytest.approx(special.betainc(a, b, x), rel=1e-12)
-        with pytest.raises(ValueError):
-            regularized_incomplete_beta(a, b, 1.5)
-
-    def test_band_matches_scipy_interval(self):
-        stats = pytest.importorskip("scipy.stats")
-        x = np.random.default_rng(0).normal(size=(7, 5))
-        mean, lo, hi = mean_confidence_band(x, 0.9)
-        ref_lo, ref_hi = stats.t.interval(0.9, 6, loc=x.mean(0), scale=stats.sem(x, axis=0))
-        np.testing.assert_allclose(lo, ref_lo, rtol=1e-10)
-        np.testing.assert_allclose(hi, ref_hi, rtol=1e-10)
-        single = mean_confidence_band(x[:1])
-        assert all(np.array_equal(v, x[0]) for v in single)
-
-    @pytest.mark.parametrize("bad", [dict(p=0.0, df=3), dict(p=1.0, df=3), dict(p=0.5, df=0)])
-    def test_bad_arguments(self, bad):
-        with pytest.raises(ValueError):
-            student_t_ppf(**bad)
-
-
-class TestOutputs:
-    def test_figure1_png_written(self, tmp_path):
-        pytest.importorskip("matplotlib")
-        from torchrl_nsd.experiments.plotting import plot_figure1
-
-        runs = SweepSpec(scenarios=[A, MC], seeds=3).runs()
-        rng = np.random.default_rng(0)
-        results = [_result(None, returns=rng.normal(size=12)) for _ in runs]
-        panels = figure1_panels(runs, results)
-        assert [p.panel for p in panels] == ["a", "e"] and set(panels[0].curves) == {"nsd_rl", "gpomdp"}
-        assert panels[0].curves["gpomdp"]["runs"] == 3 and len(panels[0].curves["gpomdp"]["mean"]) == 12
-        paths = plot_figure1(panels, tmp_path)
-        assert [p.name for p in paths] == [f"figure1_a_{A}.png", f"figure1_e_{MC}.png", "figure1.png"]
-        assert all(p.stat().st_size > 5000 for p in paths)
-
-    def test_reproduce_end_to_end(self, pool_sweep):
-        out, _ = pool_sweep  # the runs are already there: reproduce only aggregates and plots
-        pytest.importorskip("matplotlib")
-        rep = reproduce(tiny_spec(), out, workers=2, progress=False)
-        assert (rep.outcome.executed, rep.outcome.skipped) == (0, 4)
-        assert rep.files["table4"].read_text() == rep.table4_markdown and "Pendulum-v0" in rep.table4_markdown
-        assert len(rep.files["summary"].read_text().splitlines()) == 5
-        assert [p.name for p in rep.files["figure1"]] == [f"figure1_a_{A}.png", "figure1.png"]
-
-    def test_cli_reproduce(self, tmp_path, capsys):
-        sets = [f"{k}={v}" for k, v in TINY.items()]
-        rc = main(["reproduce", "--configs", "e", "--seeds", "1", "--workers", "0", "--out", str(tmp_path),
-                   "--no-progress", "--no-plots", "--set", *sets])
-        assert rc == 0
-        text = capsys.readouterr().out
-        assert "Mountain Car" in text and "2 computed" in text and "elapsed:" in text and "table4.md" in text
-        assert len(list((tmp_path / "runs").glob("*.json"))) == 2
-
-    def test_cli_engine_flag_selects_the_engine(self, tmp_path, monkeypatch):
-        seen = []
-        real = sweep.execute_runs
-        monkeypatch.setattr(sweep, "execute_runs", lambda task: seen.append(task[0]) or real(task))
-        sets = [f"{k}={v}" for k, v in TINY.items()]
-        for engine in ("trainer", "batched"):
-            assert main(["reproduce", "--configs", "a", "--seeds", "1", "--workers", "0", "--out",
-                         str(tmp_path / engine), "--no-progress", "--no-plots", "--engine", engine, "--set", *sets]) == 0
-        assert seen == ["trainer", "trainer", "batched", "batched"]
-
-
 class TestBatchedEngine:
     """The default engine: seeds of one configuration trained together, one file per run."""
 
-    def test_one_file_per_run_resume_and_independence_from_grouping(self, tmp_path):
+    def test_one_file_per_run_resume_and_independence_from_grouping(self, tiny_spec, tmp_path):
         spec = tiny_spec(engine="batched", seeds=3)
         first = run_sweep(spec, tmp_path / "a", workers=0, progress=False)
         assert (first.executed, first.skipped, first.errors) == (6, 0, {})
@@ -371,12 +221,12 @@ class TestBatchedEngine:
         direct = SeedBatchedRunner(first.runs[0].config, seeds=[0, 1, 2]).run()
         assert [r.returns for r in direct] == [r.returns for r in first.results[:3]]
 
-    def test_engine_is_part_of_the_key(self):
+    def test_engine_is_part_of_the_key(self, tiny_spec):
         b, t = tiny_spec(engine="batched").runs(), tiny_spec(engine="trainer").runs()
         assert all(x.key != y.key for x, y in zip(b, t))
         assert [x.config for x in b] == [y.config for y in t]
 
-    def test_a_failed_task_reports_each_of_its_runs(self, tmp_path, monkeypatch):
+    def test_a_failed_task_reports_each_of_its_runs(self, tiny_spec, tmp_path, monkeypatch):
         from torchrl_nsd.engines import seed_batched as vectorized
 
         def boom(self):
@@ -386,7 +236,7 @@ class TestBatchedEngine:
         res = run_sweep(tiny_spec(engine="batched", algorithms=["gpomdp"]), tmp_path, workers=0, progress=False)
         assert res.executed == 0 and len(res.errors) == 2 and not list((tmp_path / "runs").glob("*.json"))
 
-    def test_bad_engine_and_task_size(self):
+    def test_bad_engine_and_task_size(self, tiny_spec):
         with pytest.raises(ValueError, match="engine"):
             tiny_spec(engine="gpu")
         with pytest.raises(ValueError, match="seeds_per_task"):
