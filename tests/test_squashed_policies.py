@@ -32,7 +32,6 @@ from torchrl.modules import (
 )
 
 from torchrl_nsd.detection import (
-    change_test,
     check_supported_policy,
     optimal_target_gaussian,
     policy_distribution_params,
@@ -41,6 +40,7 @@ from torchrl_nsd.detection.batch_comparison import change_test_from_distribution
 from torchrl_nsd.estimators import PerDecisionISEstimator
 
 N, T, OBS, ACT = 24, 6, 3, 2
+B = 500  # bootstrap resamples of the change tests below (the size test uses 200)
 
 
 class SigmoidNormal(D.TransformedDistribution):
@@ -73,10 +73,6 @@ def _actor(net, distribution_class=TanhNormal, kwargs=None, return_log_prob=True
         net, in_keys=["loc", "scale"], distribution_class=distribution_class,
         distribution_kwargs=kwargs or {}, return_log_prob=return_log_prob,
     )
-
-
-def _params(module):
-    return TensorDict.from_module(module).data.clone()
 
 
 def _perturbed(params, g, size):
@@ -118,11 +114,6 @@ def _batches(actor, params, g, n=N, t=T, obs_scale=1.0):
     return squashed, plain
 
 
-def _run(actor, new, p_new, old, p_old, seed=0, num_resamples=500):
-    return change_test(actor, new, p_new, old, p_old, estimator=PerDecisionISEstimator(),
-                       num_resamples=num_resamples, generator=torch.Generator().manual_seed(seed))
-
-
 def _pdis_by_hand(actor, net, p_new, p_old, plain, behaviour):
     """Ĵ of Eq. 7 on the base actions, with the Gaussian log-density written out."""
     def loc_scale(p):
@@ -145,17 +136,17 @@ def _pdis_by_hand(actor, net, p_new, p_old, plain, behaviour):
 class TestSquashingChangesNothing:
     @pytest.mark.parametrize("name", sorted(SQUASHED))
     @pytest.mark.parametrize("separation", [0.0, 0.05, 0.3])
-    def test_pdis_and_decisions_equal_the_base_gaussian(self, name, separation):
+    def test_pdis_and_decisions_equal_the_base_gaussian(self, clone_params, run_change_test, name, separation):
         cls, kwargs = SQUASHED[name]
         net = _net()
         squashed_actor, normal_actor = _actor(net, cls, kwargs), _actor(net, IndependentNormal)
         g = torch.Generator().manual_seed(1)
-        p_old = _params(squashed_actor)
+        p_old = clone_params(squashed_actor)
         p_new = _perturbed(p_old, g, separation)
         old, old_plain = _batches(squashed_actor, p_old, g)
         new, new_plain = _batches(squashed_actor, p_new, g)
-        res = _run(squashed_actor, new, p_new, old, p_old)
-        ref = _run(normal_actor, new_plain, p_new, old_plain, p_old)
+        res = run_change_test(squashed_actor, new, p_new, old, p_old, num_resamples=B)
+        ref = run_change_test(normal_actor, new_plain, p_new, old_plain, p_old, num_resamples=B)
         by_hand = (_pdis_by_hand(squashed_actor, net, p_new, p_old, new_plain, "new"),
                    _pdis_by_hand(squashed_actor, net, p_new, p_old, old_plain, "old"))
         assert (res.estimate_new, res.estimate_old) == pytest.approx(by_hand, rel=1e-9, abs=1e-9)
@@ -165,22 +156,22 @@ class TestSquashingChangesNothing:
         assert (res.pvalue, res.reject) == (ref.pvalue, ref.reject)
         assert (res.ess_new, res.ess_old) == pytest.approx((ref.ess_new, ref.ess_old), rel=1e-9)
 
-    def test_a_change_is_detected_through_the_squashing(self):
+    def test_a_change_is_detected_through_the_squashing(self, clone_params, run_change_test):
         """The oracle can fail: a shifted reward on the new batch is rejected, on both views."""
         net = _net()
         actor = _actor(net, TanhNormal, {"low": -2.0, "high": 3.0})
         g = torch.Generator().manual_seed(2)
-        p = _params(actor)
+        p = clone_params(actor)
         old, _ = _batches(actor, p, g)
         new, _ = _batches(actor, p, g)
         new["next", "reward"] = new["next", "reward"] - 1.0
-        assert _run(actor, new, p, old, p).reject
+        assert run_change_test(actor, new, p, old, p, num_resamples=B).reject
 
 
 class TestIdenticalParameters:
     @pytest.mark.parametrize("name", sorted(SQUASHED))
     @pytest.mark.parametrize("dtype, tol, obs_scale", [(torch.float64, 1e-12, 8.0), (torch.float32, 1e-4, 1.0)])
-    def test_weights_are_one(self, name, dtype, tol, obs_scale):
+    def test_weights_are_one(self, clone_params, run_change_test, name, dtype, tol, obs_scale):
         """π_μ = π_b: on-policy PDIS is the mean return, ESS = N, also at and near the bounds.
 
         In float64 even far out in saturation (base means ~30, behaviour log-probs ~ -1e6 at
@@ -191,7 +182,7 @@ class TestIdenticalParameters:
         cls, kwargs = SQUASHED[name]
         net = _net(dtype)
         actor = _actor(net, cls, kwargs)
-        p = _params(actor)
+        p = clone_params(actor)
         g = torch.Generator().manual_seed(3)
         # wide observations push many base means far out: saturated squashed actions
         b, _ = _batches(actor, p, g, obs_scale=obs_scale)
@@ -203,20 +194,20 @@ class TestIdenticalParameters:
             b["action_log_prob"] = actor.get_dist(b).log_prob(b["action"])
         finite = b["action_log_prob"].isfinite().all(-1)
         b = b[finite]  # the sigmoid's exact bounds have log-prob -inf (never sampled)
-        res = _run(actor, b, p, b, p)
+        res = run_change_test(actor, b, p, b, p, num_resamples=B)
         mean_return = float(b["next", "reward"].sum((-2, -1)).double().mean())
         n = b.shape[0]
         assert res.estimate_new == pytest.approx(mean_return, rel=tol, abs=tol)
         assert res.ess_new == pytest.approx(n, rel=tol) and res.ess_old == pytest.approx(n, rel=tol)
         assert (res.statistic, res.pvalue, res.reject) == (0.0, 1.0, False)
 
-    def test_bitwise_target_log_prob_in_float64(self):
+    def test_bitwise_target_log_prob_in_float64(self, clone_params):
         """The target log-prob of π_μ = π_b is the stored behaviour log-prob, bit for bit."""
         from torchrl_nsd.detection.batch_comparison import _target_log_prob
 
         net = _net()
         actor = _actor(net, TanhNormal, {"low": -2.0, "high": 3.0})
-        b, _ = _batches(actor, _params(actor), torch.Generator().manual_seed(4), obs_scale=8.0)
+        b, _ = _batches(actor, clone_params(actor), torch.Generator().manual_seed(4), obs_scale=8.0)
         with torch.no_grad():
             kind, params = policy_distribution_params(actor.get_dist(b))
         assert kind == "squashed_gaussian"
@@ -224,12 +215,12 @@ class TestIdenticalParameters:
 
 
 class TestErrors:
-    def test_different_bounds_are_a_clear_error(self):
+    def test_different_bounds_are_a_clear_error(self, clone_params):
         loc, scale = torch.zeros(N, T, ACT), torch.ones(N, T, ACT)
         _, narrow = policy_distribution_params(TanhNormal(loc, scale, low=-1.0, high=1.0))
         _, wide = policy_distribution_params(TanhNormal(loc, scale, low=-5.0, high=5.0))
         actor = _actor(_net(torch.float32))
-        b, _ = _batches(actor, _params(actor), torch.Generator().manual_seed(5))
+        b, _ = _batches(actor, clone_params(actor), torch.Generator().manual_seed(5))
         with pytest.raises(ValueError, match="different bijections.*same low/high"):
             change_test_from_distributions("squashed_gaussian", (narrow, wide), (narrow, wide), b, b,
                                            estimator=PerDecisionISEstimator())
@@ -268,7 +259,7 @@ class TestCheckSupportedPolicy:
         actor = ProbabilisticActor(net, in_keys=["logits"], distribution_class=cls, return_log_prob=True)
         assert check_supported_policy(actor).kind == "categorical"
 
-    def test_masked_categorical_runs_end_to_end(self):
+    def test_masked_categorical_runs_end_to_end(self, clone_params, run_change_test):
         """Accepted statically because the test handles it: masked actions get π_μ = 0."""
         torch.manual_seed(0)
         net = TensorDictModule(nn.Linear(OBS, 4), in_keys=["observation"], out_keys=["logits"])
@@ -282,12 +273,12 @@ class TestCheckSupportedPolicy:
             actor(td)
         done = torch.zeros(N, T, 1, dtype=torch.bool)
         td["next"] = TensorDict({"reward": torch.randn(N, T, 1, generator=g), "done": done}, [N, T])
-        p = _params(actor)
-        res = _run(actor, td, p, td, p)
+        p = clone_params(actor)
+        res = run_change_test(actor, td, p, td, p, num_resamples=B)
         assert res.ess_new == pytest.approx(N) and res.estimate_new == pytest.approx(
             float(td["next", "reward"].sum((-2, -1)).mean()), rel=1e-5)
         q = _perturbed(p, g, 0.3)
-        assert math.isfinite(_run(actor, td, q, td, p).estimate_new)
+        assert math.isfinite(run_change_test(actor, td, q, td, p, num_resamples=B).estimate_new)
 
     @pytest.mark.parametrize("cls, match", [
         (TruncatedNormal, "TruncatedNormal.*use TanhNormal"),
@@ -310,20 +301,20 @@ class TestCheckSupportedPolicy:
 
 class TestSize:
     @pytest.mark.parametrize("separation", [0.0, 0.05])
-    def test_rejection_rate_under_h0_is_alpha(self, separation):
+    def test_rejection_rate_under_h0_is_alpha(self, clone_params, run_change_test, separation):
         """H0 (a stationary task): both batches from the same TanhNormal policy (and from two
         nearby ones, whose IS estimates are also unbiased for J(π_μ)); 200 seeded tests."""
         net = _net(torch.float32)
         actor = _actor(net, TanhNormal, {"low": -2.0, "high": 3.0})
         g = torch.Generator().manual_seed(6)
-        p_old = _params(actor)
+        p_old = clone_params(actor)
         p_new = _perturbed(p_old, g, separation)
         rejections = 0
         tests = 200
         for i in range(tests):
             old, _ = _batches(actor, p_old, g, n=16, t=4)
             new, _ = _batches(actor, p_new, g, n=16, t=4)
-            rejections += _run(actor, new, p_new, old, p_old, seed=i, num_resamples=200).reject
+            rejections += run_change_test(actor, new, p_new, old, p_old, seed=i, num_resamples=200).reject
         alpha = 0.05
         sd = math.sqrt(alpha * (1 - alpha) / tests)
         assert abs(rejections / tests - alpha) <= 3 * sd, rejections
