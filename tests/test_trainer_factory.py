@@ -51,11 +51,13 @@ def test_extra_hooks_are_registered_after_nsds():
 
 
 def test_attach_nsd_on_cartpole_keeps_the_users_learning_rate():
-    env = SerialEnv(2, lambda: GymEnv("CartPole-v1"))
+    torch.manual_seed(0)
+    env = SerialEnv(6, lambda: GymEnv("CartPole-v1"))
+    env.set_seed(0)
     policy = make_policy(env)
     loss = GPOMDPLoss(policy, baseline=None)
     opt = torch.optim.Adam(loss.parameters(), lr=0.01)
-    frames = 2 * 30
+    frames = 6 * 30
     collector = Collector(env, policy, frames_per_batch=frames, total_frames=frames * 8, reset_at_each_iter=True,
                           auto_register_policy_transforms=False)
     trainer = Trainer(collector=collector, total_frames=frames * 8, frame_skip=1, optim_steps_per_batch=1,

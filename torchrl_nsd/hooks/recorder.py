@@ -7,7 +7,7 @@ from pathlib import Path
 from tensordict import TensorDictBase
 from torchrl.trainers import TrainerHookBase
 
-from .._trajectories import valid_step_mask
+from .._trajectories import batch_mean_return
 
 __all__ = ["IterationRecorder"]
 
@@ -36,9 +36,7 @@ class IterationRecorder(TrainerHookBase):
         self.rows: list[dict] = []
 
     def __call__(self, batch: TensorDictBase) -> dict:
-        mask = valid_step_mask(batch, self.done_key)
-        reward = batch.get(self.reward_key).reshape(batch.shape)
-        ret = float((reward * mask).sum() / batch.shape[0])
+        ret = batch_mean_return(batch, self.reward_key, self.done_key)
         row = {"iteration": len(self.rows), "mean_return": ret}
         drift = batch.get(self.drift_key, None)
         if drift is not None:
