@@ -64,7 +64,7 @@ import logging
 from collections.abc import Sequence
 
 import torch
-from tensordict import TensorDict, TensorDictBase, pad
+from tensordict import TensorDict, TensorDictBase
 
 from .._validation import check_bool, check_key
 
@@ -138,7 +138,10 @@ class EpisodeAssembler:
         self.batches_seen = 0
         self.num_dropped = 0  # steps dropped: fragments of episodes whose start was not seen
         self.rows_are_episodes = False
-        self._pending: dict = {}  # key -> (fragment [L], next expected step count or None)
+        # the steps of the pending fragments, one after the other, and key -> (offset, length,
+        # next expected step count or None) into it
+        self._pool: TensorDictBase | None = None
+        self._pending: dict = {}
         self._orphans: set = set()
 
     @property
@@ -147,13 +150,12 @@ class EpisodeAssembler:
         return len(self._pending)
 
     # -- one batch -------------------------------------------------------------------
-    def _kind(self, key, top: bool, sc: torch.Tensor | None) -> str:
-        if sc is not None:
-            count = int(sc)
+    def _kind(self, key, top: bool, count: int | None) -> str:
+        if count is not None:
             if count == 0:
                 return _START
             pending = self._pending.get(key)
-            if top and pending is not None and pending[1] in (None, count):
+            if top and pending is not None and pending[2] in (None, count):
                 return _CONTINUED
             return _ORPHAN
         if not top:
@@ -164,12 +166,9 @@ class EpisodeAssembler:
             return _ORPHAN
         return _START if (self.batches_seen > 0 or self.first_batch_starts_episodes) else _ORPHAN
 
-    def __call__(self, batch: TensorDictBase) -> TensorDictBase:
-        """The episodes that complete in ``batch``, padded to ``[n_episodes, T_max]``."""
-        if not isinstance(batch, TensorDictBase) or batch.batch_dims < 1:
-            raise ValueError("expected a TensorDict with a time dimension (batch_size [..., T])")
+    def _read(self, batch: TensorDictBase):
         length = batch.batch_size[-1]
-        rows = batch.batch_size.numel() // max(length, 1) if length else 0
+        rows = batch.batch_size.numel() // length if length else 0
         done = _flat(batch, self.done_key, rows, length)
         if done is None:
             raise KeyError(f"done_key {self.done_key!r} not found in the batch")
@@ -177,87 +176,110 @@ class EpisodeAssembler:
         mask = _flat(batch, self.mask_key, rows, length)
         mask = torch.ones_like(done) if mask is None else mask.to(torch.bool).cpu()
         tids, counts = (_flat(batch, k, rows, length) for k in (self.traj_key, self.step_count_key))
-        tids = None if tids is None else tids.cpu()
-        counts = None if counts is None else counts.cpu()
+        # a new fragment at the top of each row, after a done, where the id or the mask changes
+        new = torch.ones_like(done)
+        new[:, 1:] = done[:, :-1] | (mask[:, 1:] != mask[:, :-1])
+        if tids is not None:
+            tids = tids.cpu()
+            new[:, 1:] |= tids[:, 1:] != tids[:, :-1]
+        first = new.reshape(-1).nonzero().squeeze(-1)
+        last = torch.cat([first[1:] - 1, first.new_full((1,), rows * length - 1)]) if first.numel() else first
+        segments = {
+            "first": first.tolist(), "last": last.tolist(),
+            "valid": mask.reshape(-1)[first].tolist(), "complete": done.reshape(-1)[last].tolist(),
+            "key": None if tids is None else tids.reshape(-1)[first].tolist(),
+            "count": None if counts is None else counts.cpu().reshape(-1)[first].tolist(),
+            "last_count": None if counts is None else counts.cpu().reshape(-1)[last].tolist(),
+        }
+        return rows, length, segments
+
+    def __call__(self, batch: TensorDictBase) -> TensorDictBase:
+        """The episodes that complete in ``batch``, padded to ``[n_episodes, T_max]``."""
+        if not isinstance(batch, TensorDictBase) or batch.batch_dims < 1:
+            raise ValueError("expected a TensorDict with a time dimension (batch_size [..., T])")
+        rows, length, seg = self._read(batch)
         data = batch if self.keys is None else batch.select(*self.keys, strict=False)
-        data = data.reshape(rows, length)
-
+        data = data.reshape(-1)
+        pool_size = 0 if self._pool is None else self._pool.numel()
+        offset = pool_size  # current steps come after the pool in the gather source
         emitted, pending, orphans = [], {}, set()
-        simple = batch.batch_dims == 2  # each row one whole episode from t = 0 (the legacy layout)
-        for r in range(rows):
-            idx = mask[r].nonzero().squeeze(-1)
-            if idx.numel() == 0:
-                simple = False
+        row_ok = [False] * rows  # the row is one whole episode from t = 0 (the legacy layout)
+        row_top = [True] * rows
+        for j, (f, l_) in enumerate(zip(seg["first"], seg["last"])):
+            if not seg["valid"][j]:
                 continue
-            d = done[r, idx]
-            new = torch.zeros(idx.numel(), dtype=torch.bool)
-            new[0] = True
-            new[1:] = d[:-1]
-            if tids is not None:
-                new[1:] |= tids[r, idx[1:]] != tids[r, idx[:-1]]
-            starts = new.nonzero().squeeze(-1).tolist()
-            for n_seg, (s, e) in enumerate(zip(starts, starts[1:] + [idx.numel()])):
-                steps = idx[s:e]
-                key = int(tids[r, steps[0]]) if tids is not None else ("row", r)
-                sc = None if counts is None else counts[r, steps[0]]
-                kind = self._kind(key, n_seg == 0, sc)
-                complete = bool(d[e - 1])
-                if n_seg == 0:
-                    simple = simple and kind == _START and int(steps[0]) == 0 and complete
-                elif complete and kind != _ORPHAN:
-                    simple = False  # a second episode completes in the row
-                if kind == _ORPHAN:
-                    self.num_dropped += steps.numel()
-                    if not complete:
-                        orphans.add(key)
-                    continue
-                fragment = data[r][steps]
-                if kind == _CONTINUED:
-                    fragment = torch.cat([self._pending.pop(key)[0], fragment], 0)
-                if complete:
-                    emitted.append(fragment)
-                else:
-                    nxt = None if counts is None else int(counts[r, steps[-1]]) + 1
-                    pending[key] = (fragment, nxt)
+            r = f // length if length else 0
+            top, row_top[r] = row_top[r], False
+            key = ("row", r) if seg["key"] is None else int(seg["key"][j])
+            kind = self._kind(key, top, None if seg["count"] is None else int(seg["count"][j]))
+            complete = bool(seg["complete"][j])
+            if top:
+                row_ok[r] = kind == _START and f == r * length and complete
+            elif complete and kind != _ORPHAN:
+                row_ok[r] = False  # a second episode completes in the row
+            if kind == _ORPHAN:
+                self.num_dropped += l_ - f + 1
+                if not complete:
+                    orphans.add(key)
+                continue
+            index = list(range(offset + f, offset + l_ + 1))
+            if kind == _CONTINUED:
+                start, size, _ = self._pending.pop(key)
+                index = list(range(start, start + size)) + index
+            if complete:
+                emitted.append(index)
+            else:
+                pending[key] = (index, None if seg["last_count"] is None else int(seg["last_count"][j]) + 1)
         # every pending episode that its env did not continue is lost
-        for fragment, _ in self._pending.values():
-            self.num_dropped += fragment.numel()
-        self._pending, self._orphans = pending, orphans
+        self.num_dropped += sum(size for _, size, _ in self._pending.values())
+        source = data if self._pool is None else torch.cat([self._pool, data], 0)
+        out = self._gather(source, emitted)
+        self._pool, self._pending, pos = None, {}, 0
+        if pending:
+            self._pool = source[torch.tensor([i for index, _ in pending.values() for i in index])]
+            for key, (index, nxt) in pending.items():
+                self._pending[key] = (pos, len(index), nxt)
+                pos += len(index)
+        self._orphans = orphans
         self.batches_seen += 1
-        self.rows_are_episodes = bool(simple and rows > 0)
-        return self._pad(emitted, data)
+        self.rows_are_episodes = batch.batch_dims == 2 and rows > 0 and all(row_ok)
+        return out
 
-    def _pad(self, episodes: list, data: TensorDictBase) -> TensorDictBase:
+    def _gather(self, source: TensorDictBase, episodes: list[list[int]]) -> TensorDictBase:
+        """The episodes (lists of indices into ``source``) as one zero-padded ``[n, T_max]`` batch."""
         if not episodes:
-            return data[:0, :0].clone()
-        longest = max(ep.numel() for ep in episodes)
-        out = torch.stack([pad(ep, [0, longest - ep.numel()]) for ep in episodes], 0)
-        lengths = torch.tensor([ep.numel() for ep in episodes])
+            return source[:0].unsqueeze(-1)[:, :0].clone()
+        longest = max(len(ep) for ep in episodes)
+        zero = source.numel()  # one zero step appended at the end: the padding
+        index = torch.tensor([ep + [zero] * (longest - len(ep)) for ep in episodes])
+        source = torch.cat([source, source[:1].clone().zero_()], 0)
+        out = source[index]
+        lengths = torch.tensor([len(ep) for ep in episodes])
         out.set(self.mask_key, (torch.arange(longest) < lengths.unsqueeze(-1)).to(out.device))
         return out
 
     # -- checkpointing ---------------------------------------------------------------
     def state_dict(self) -> dict:
-        """Pending fragments (TensorDicts with their batch size), orphans and counters."""
+        """Pending fragments (a TensorDict of their steps, with its batch size), orphans and counters."""
         return {
             "batches_seen": self.batches_seen,
             "num_dropped": self.num_dropped,
-            "pending": [
-                {"key": _encode_key(k), "fragment": f, "batch_size": list(f.batch_size), "next_count": n}
-                for k, (f, n) in self._pending.items()
-            ],
+            "pool": self._pool,
+            "pool_size": None if self._pool is None else list(self._pool.batch_size),
+            "pending": [[_encode_key(k), start, size, nxt] for k, (start, size, nxt) in self._pending.items()],
             "orphans": [_encode_key(k) for k in self._orphans],
         }
 
     def load_state_dict(self, state_dict: dict) -> None:
-        """Restore :meth:`state_dict` (fragments may come back as plain nested dicts)."""
+        """Restore :meth:`state_dict` (the pool may come back as a plain nested dict)."""
         self.batches_seen = int(state_dict["batches_seen"])
         self.num_dropped = int(state_dict["num_dropped"])
-        self._pending = {}
-        for item in state_dict["pending"]:
-            frag = item["fragment"]
-            if not isinstance(frag, TensorDictBase):
-                frag = TensorDict(frag, batch_size=[int(s) for s in item["batch_size"]])
-            nxt = item["next_count"]
-            self._pending[_decode_key(item["key"])] = (frag, None if nxt is None else int(nxt))
+        pool = state_dict["pool"]
+        if pool is not None and not isinstance(pool, TensorDictBase):
+            pool = TensorDict(pool, batch_size=[int(s) for s in state_dict["pool_size"]])
+        self._pool = pool
+        self._pending = {
+            _decode_key(k): (int(start), int(size), None if nxt is None else int(nxt))
+            for k, start, size, nxt in state_dict["pending"]
+        }
         self._orphans = {_decode_key(k) for k in state_dict["orphans"]}

@@ -10,27 +10,79 @@ armed, optimizer reset on an alarm) is a strategy such as
 and adaptation objects.
 
 Without a ``Trainer``, call :meth:`NonStationarityDetector.step` after each collection.
+
+What ``D_i`` is. The detector accepts every batch layout a TorchRL collector yields (see
+:mod:`torchrl_nsd.estimators.episodes`) and tests whole episodes only: ``D_i`` is the set of
+episodes that *completed* in iteration ``i``, assembled from their fragments by an
+:class:`~torchrl_nsd.estimators.EpisodeAssembler`. With ``reset_at_each_iter=True`` (each row one
+episode starting at ``t = 0``) that is the batch itself, used as before, bit for bit. An episode
+of ``D_i`` may have been collected partly by earlier parameters. The comparison of ``D_i`` with
+``D_{i−k}`` stays valid under H0 because (a) PDIS (Eq. 7) weights each step by the behaviour
+log-probability stored with it when it was collected, and a behaviour that changes between steps
+only as a function of the past keeps the per-decision weights a martingale, so each estimate is
+unbiased for the return of the target; (b) π_μ is computed per state from the same pair
+(θ_i, θ_{i−k}) on both batches (Eq. 14), so both estimate the same ``J(π_μ)``; (c) every episode
+completes in exactly one iteration, so no step enters two batches, and in a stationary
+environment the episodes that end in an iteration are distributed like any episode (each episode
+has exactly one end, so there is no length bias, unlike the episode that *covers* a given step).
+Fragments are never compared, so batches never differ by how much of an episode they hold.
+
+Too few episodes. A test for which ``D_i`` or ``D_{i−k}`` holds fewer than ``min_episodes``
+complete episodes is skipped: the record says ``insufficient=True`` (and ``degenerate=True``, so it
+does not enter the CUSUM, like a test with an effective sample size below 2), with one
+``UserWarning``. Batches with fewer than :data:`FEW_EPISODES` episodes warn once when they are
+stored or tested: the effective sample size of a test is at most the number of episodes. An
+iteration without any complete episode carries no mean return: the ``"auto"`` activation rule
+sees only the iterations that completed episodes.
 """
 from __future__ import annotations
 
 import logging
+import warnings
 from collections.abc import Callable, Sequence
+from contextlib import contextmanager
+from types import SimpleNamespace
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.trainers import TrainerHookBase
 
 from .._trajectories import batch_mean_return
-from .._validation import check_key, check_positive_int, check_probability, check_seed
+from .._validation import check_bool, check_choice, check_key, check_positive_int, check_probability, check_seed
 from ..adaptation import OptimizerReset
+from ..detection import schedule as _schedule_module
 from ..detection.batch_comparison import change_test
 from ..detection.policy_support import check_supported_policy
 from ..detection.schedule import NSDSchedule
-from ..estimators import PerDecisionISEstimator
+from ..estimators import EpisodeAssembler, PerDecisionISEstimator
 
-__all__ = ["NonStationarityDetector"]
+__all__ = ["FEW_EPISODES", "LAYOUTS", "NonStationarityDetector"]
 
 logger = logging.getLogger(__name__)
+
+LAYOUTS = ("auto", "rows")
+"""``"auto"``: any collector batch, whole episodes only; ``"rows"``: every row is one trajectory
+from ``t = 0`` (steps after its first done are ignored, a row without a done is a trajectory of
+horizon ``T``), the layout of :mod:`torchrl_nsd._trajectories`."""
+
+FEW_EPISODES = 10
+"""Below this many complete episodes per batch the detector warns (once) that its tests are weak."""
+
+
+class _WithoutDegenerateNotice(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "degenerate change test" not in record.getMessage()
+
+
+@contextmanager
+def _quiet_degenerate_notice():
+    """Silence the schedule's "degenerate change test" notice for a test skipped for lack of episodes."""
+    filt = _WithoutDegenerateNotice()
+    _schedule_module.logger.addFilter(filt)
+    try:
+        yield
+    finally:
+        _schedule_module.logger.removeFilter(filt)
 
 
 def _as_tensordict(value, batch_size) -> TensorDictBase:
@@ -80,6 +132,11 @@ class NonStationarityDetector(TrainerHookBase):
         convergence_rtol: the mean return of the last ``convergence_window / 2``
             iterations must be within this relative distance of the previous half.
         seed: seed of the bootstrap's generator.
+        layout: ``"auto"`` (default: whole episodes out of any collector batch) or ``"rows"``
+            (each row one trajectory from ``t = 0``, as :data:`LAYOUTS` says).
+        min_episodes: a test whose batches hold fewer complete episodes is skipped (at least 2).
+        first_batch_starts_episodes: whether the first fragments seen, when no step count says
+            otherwise, start episodes (:class:`~torchrl_nsd.estimators.EpisodeAssembler`).
 
     Examples:
         A plain loop (no ``Trainer``): collect, :meth:`step`, update.
@@ -124,6 +181,9 @@ class NonStationarityDetector(TrainerHookBase):
         convergence_window: int = 20,
         convergence_rtol: float = 0.05,
         seed: int = 0,
+        layout: str = "auto",
+        min_episodes: int = 2,
+        first_batch_starts_episodes: bool = True,
     ) -> None:
         if not hasattr(policy, "get_dist"):
             raise ValueError("policy must be a probabilistic actor exposing get_dist(), e.g. ProbabilisticActor")
@@ -164,6 +224,14 @@ class NonStationarityDetector(TrainerHookBase):
         self.estimator = estimator
         self.action_key = check_key("action_key", action_key)
         self.generator = torch.Generator().manual_seed(int(check_seed("seed", seed)))
+        self.layout = check_choice("layout", layout, LAYOUTS)
+        self.min_episodes = check_positive_int("min_episodes", min_episodes, minimum=2)
+        self.assembler = EpisodeAssembler(
+            keys=self._snapshot_keys(), done_key=estimator.done_key, mask_key=estimator.mask_key,
+            first_batch_starts_episodes=check_bool("first_batch_starts_episodes", first_batch_starts_episodes),
+        )
+        self._last_mean: float | None = None  # the mean return of the last iteration with episodes
+        self._warned: set[str] = set()
 
     # -- views of the schedule -------------------------------------------------------
     @property
@@ -210,15 +278,39 @@ class NonStationarityDetector(TrainerHookBase):
         trainer.register_module(name, self)
 
     # -- Algorithm 1 -----------------------------------------------------------------
-    def _snapshot(self, batch: TensorDictBase) -> TensorDictBase:
-        keys = list(self.policy.in_keys) + [
+    def _snapshot_keys(self) -> list:
+        return list(self.policy.in_keys) + [
             self.action_key,
             self.estimator.behaviour_log_prob_key,
             self.estimator.reward_key,
             self.estimator.done_key,
             self.estimator.mask_key,
         ]
-        return batch.select(*keys, strict=False).clone()
+
+    def _snapshot(self, batch: TensorDictBase) -> TensorDictBase:
+        return batch.select(*self._snapshot_keys(), strict=False).clone()
+
+    def episodes(self, batch: TensorDictBase) -> TensorDictBase:
+        """``D_i``: the complete episodes of ``batch`` as an ``[n_episodes, T]`` TensorDict.
+
+        With ``layout="rows"``, or when each row of ``batch`` is one whole episode from ``t = 0``,
+        this is ``batch`` itself; otherwise the episodes the assembler completes with it (its
+        pending fragments advance: call it once per batch, as :meth:`step` does).
+        """
+        if self.layout == "rows":
+            if batch.batch_dims < 2:
+                raise ValueError(f"layout='rows' needs [n_traj, T] batches, got batch_size={list(batch.batch_size)}")
+            return batch
+        try:
+            episodes = self.assembler(batch)
+        except (KeyError, ValueError) as err:
+            raise ValueError(f"NSD-RL iteration {self.iteration}: {err}") from None
+        return batch if self.assembler.rows_are_episodes else episodes
+
+    def _warn_once(self, what: str, message: str) -> None:
+        if what not in self._warned:
+            self._warned.add(what)
+            warnings.warn(message, UserWarning, stacklevel=3)
 
     def _params(self) -> TensorDictBase:
         return TensorDict.from_module(self.policy).data
@@ -231,29 +323,63 @@ class NonStationarityDetector(TrainerHookBase):
         ``nsd_pvalue``, ...).
         """
         est = self.estimator
-        try:
-            mean = batch_mean_return(batch, est.reward_key, est.done_key, est.mask_key)
-        except ValueError as err:
-            raise ValueError(f"NSD-RL iteration {self.iteration}: {err}") from None
+        d_i = self.episodes(batch)
+        n = int(d_i.batch_size[0])
+        if n:
+            try:
+                mean = batch_mean_return(d_i, est.reward_key, est.done_key, est.mask_key)
+            except ValueError as err:
+                raise ValueError(f"NSD-RL iteration {self.iteration}: {err}") from None
+        else:  # no complete episode: no mean return (the placeholder leaves the auto rule's list)
+            mean = 0.0 if self._last_mean is None else self._last_mean
         record = self.schedule.begin_iteration(mean)
+        if n:
+            self._last_mean = mean
+        else:
+            self.schedule.returns.pop()
+            record["mean_return"] = float("nan")
+        record["episodes"] = n
         result = None
+        if record["role"] in ("store", "test") and n < FEW_EPISODES:
+            self._warn_once(
+                "few", f"NSD-RL iteration {self.iteration}: the batch holds {n} complete episodes (fewer "
+                f"than {FEW_EPISODES}): a change test's effective sample size is at most that, so it has "
+                "little power; collect more episodes per batch (more envs, longer batches)",
+            )
         if record["role"] == "store":  # line 6
-            self.schedule.store((self._snapshot(batch), self._params().clone()))
+            self.schedule.store((self._snapshot(d_i), self._params().clone()))
         elif record["role"] == "test":  # lines 9–10
             ref_batch, ref_params = self.schedule.reference()
+            n_old = int(ref_batch.batch_size[0])
+            record["episodes_old"] = n_old
+            if min(n, n_old) < self.min_episodes:
+                return self._skip(record, n, n_old)
             result = change_test(
-                self.policy, batch, self._params(), ref_batch, ref_params, estimator=est,
+                self.policy, d_i, self._params(), ref_batch, ref_params, estimator=est,
                 alpha=self.alpha, num_resamples=self.num_resamples, generator=self.generator,
                 action_key=self.action_key,
             )
+            record["insufficient"] = False
         return self._log(self.schedule.end_iteration(record, result))
+
+    def _skip(self, record: dict, n: int, n_old: int) -> dict:
+        """A test without enough complete episodes: recorded, left out of the CUSUM."""
+        self._warn_once(
+            "insufficient", f"NSD-RL iteration {self.iteration}: the compared batches hold {n} and {n_old} "
+            f"complete episodes (min_episodes={self.min_episodes}); the test is skipped and left out of the "
+            "CUSUM (this warning is shown once; the history's records say insufficient=True)",
+        )
+        record["insufficient"] = True
+        with _quiet_degenerate_notice():
+            record = self.schedule.end_iteration(record, SimpleNamespace(reject=False, ess_new=0.0, ess_old=0.0))
+        return self._log(record)
 
     __call__ = step
 
     def _log(self, record: dict) -> dict:
         record["lr"] = self._current_lr()
         out = {"nsd_m": float(record["m"]), "nsd_alarm": float(record["alarm"]), "log_pbar": False}
-        for key in ("pvalue", "statistic", "ess"):
+        for key in ("pvalue", "statistic", "ess", "episodes"):
             if key in record:
                 out[f"nsd_{key}"] = float(record[key])
         return out
@@ -272,6 +398,8 @@ class NonStationarityDetector(TrainerHookBase):
             lambda bp: {"batch": bp[0], "params": bp[1], "batch_size": list(bp[0].batch_size)}
         )
         state["generator"] = self.generator.get_state()
+        state["assembler"] = self.assembler.state_dict()  # pending fragments travel with the checkpoint
+        state["last_mean"] = self._last_mean
         if callable(getattr(self.adaptation, "state_dict", None)):
             state["adaptation"] = self.adaptation.state_dict()
         return state
@@ -282,6 +410,9 @@ class NonStationarityDetector(TrainerHookBase):
             lambda v: (_as_tensordict(v["batch"], v.get("batch_size")), _as_tensordict(v["params"], [])),
         )
         self.generator.set_state(state_dict["generator"])
+        if "assembler" in state_dict:  # absent from checkpoints written before episodes were assembled
+            self.assembler.load_state_dict(state_dict["assembler"])
+        self._last_mean = state_dict.get("last_mean")
         if "adaptation" in state_dict and callable(getattr(self.adaptation, "load_state_dict", None)):
             self.adaptation.load_state_dict(state_dict["adaptation"])
         restore = getattr(self.adaptation, "restore", None)
