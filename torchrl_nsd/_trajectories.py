@@ -5,6 +5,11 @@ trajectory that starts at ``t = 0`` (collect with ``reset_at_each_iter=True`` an
 ``frames_per_batch = n_envs * T``). Steps after the first ``done`` of a row belong to a
 new, incomplete episode and are treated as padding; so are steps where TorchRL's
 ``("collector", "mask")`` is ``False``.
+
+Other collector layouts (episodes spanning batches, flat single-env batches, ``trajs_per_batch``)
+are brought to this one by :class:`~torchrl_nsd.estimators.EpisodeAssembler`: a padded
+``[n_episodes, T_max]`` batch of complete episodes, whose :func:`batch_mean_return` is then the
+mean return over complete episodes.
 """
 from __future__ import annotations
 

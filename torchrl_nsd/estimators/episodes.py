@@ -248,7 +248,9 @@ class EpisodeAssembler:
     def _gather(self, source: TensorDictBase, episodes: list[list[int]]) -> TensorDictBase:
         """The episodes (lists of indices into ``source``) as one zero-padded ``[n, T_max]`` batch."""
         if not episodes:
-            return source[:0].unsqueeze(-1)[:, :0].clone()
+            out = source[:0].unsqueeze(-1)[:, :0].clone()
+            out.set(self.mask_key, torch.zeros(0, 0, dtype=torch.bool, device=out.device))
+            return out
         longest = max(len(ep) for ep in episodes)
         zero = source.numel()  # one zero step appended at the end: the padding
         index = torch.tensor([ep + [zero] * (longest - len(ep)) for ep in episodes])

@@ -25,7 +25,9 @@ unbiased for the return of the target; (b) π_μ is computed per state from the 
 completes in exactly one iteration, so no step enters two batches, and in a stationary
 environment the episodes that end in an iteration are distributed like any episode (each episode
 has exactly one end, so there is no length bias, unlike the episode that *covers* a given step).
-Fragments are never compared, so batches never differ by how much of an episode they hold.
+Two caveats: right after the collector's reset only short episodes can have ended (arm after a
+warm-up), and envs with *different* fixed horizons kept in lockstep make which envs complete in
+``i`` depend on ``i`` (give every env the same task). Fragments are never compared.
 
 Too few episodes. A test for which ``D_i`` or ``D_{i−k}`` holds fewer than ``min_episodes``
 complete episodes is skipped: the record says ``insufficient=True`` (and ``degenerate=True``, so it
@@ -33,7 +35,8 @@ does not enter the CUSUM, like a test with an effective sample size below 2), wi
 ``UserWarning``. Batches with fewer than :data:`FEW_EPISODES` episodes warn once when they are
 stored or tested: the effective sample size of a test is at most the number of episodes. An
 iteration without any complete episode carries no mean return: the ``"auto"`` activation rule
-sees only the iterations that completed episodes.
+sees only the iterations that completed episodes. The assembler's pending fragments are part of
+:meth:`NonStationarityDetector.state_dict`, so a resumed run completes the episodes under way.
 """
 from __future__ import annotations
 
@@ -69,15 +72,11 @@ FEW_EPISODES = 10
 """Below this many complete episodes per batch the detector warns (once) that its tests are weak."""
 
 
-class _WithoutDegenerateNotice(logging.Filter):
-    def filter(self, record: logging.LogRecord) -> bool:
-        return "degenerate change test" not in record.getMessage()
-
-
 @contextmanager
 def _quiet_degenerate_notice():
     """Silence the schedule's "degenerate change test" notice for a test skipped for lack of episodes."""
-    filt = _WithoutDegenerateNotice()
+    filt = logging.Filter()
+    filt.filter = lambda record: "degenerate change test" not in record.getMessage()
     _schedule_module.logger.addFilter(filt)
     try:
         yield
