@@ -49,6 +49,19 @@ class TestSchedule:
         assert s.detections == [] and all(r.get("degenerate") for r in s.history if r["role"] == "test")
         assert "degenerate" in caplog.text
 
+    def test_skipped_tests_do_not_enter_the_cusum_and_no_mean_is_not_a_return(self):
+        s = NSDSchedule(window=2, threshold=1, activation=0)
+        for _ in range(4):
+            rec = s.begin_iteration(None)
+            if rec["role"] == "store":
+                s.store(None)
+            elif rec["role"] == "test":
+                s.reference()
+            s.end_iteration(rec, skipped="too few complete episodes" if rec["role"] == "test" else None)
+        tests = [r for r in s.history if r["role"] == "test"]
+        assert len(tests) == 2 and all(r["skipped"] and r["degenerate"] for r in tests)
+        assert s.detections == [] and s.returns == [] and s.cusum.statistic == 0
+
     def test_misuse_raises(self):
         s = NSDSchedule(window=2, activation=1)
         rec = s.begin_iteration(0.0)

@@ -179,23 +179,26 @@ class NSDSchedule:
             self._arm(i)
 
     # -- the two phases --------------------------------------------------------------
-    def begin_iteration(self, mean_return: float) -> dict:
+    def begin_iteration(self, mean_return: float | None) -> dict:
         """Record the batch's mean return, arm if due, and say what to do with the batch.
+
+        ``mean_return=None``: the batch has no complete episode, hence no mean return (the
+        ``"auto"`` activation rule only sees real means).
 
         Returns:
             The iteration's record so far: ``iteration``, ``role`` (``"idle"``, ``"store"``
             or ``"test"``) and ``mean_return``.
         """
-        mean_return = float(mean_return)
-        if not math.isfinite(mean_return):
+        if mean_return is not None and not math.isfinite(mean_return := float(mean_return)):
             raise ValueError(
                 f"NSD-RL iteration {self.iteration}: the mean return is {mean_return} (NaN or inf "
                 "rewards in valid steps?); the change test needs finite rewards"
             )
         i = self.iteration
-        self.returns.append(mean_return)
+        if mean_return is not None:
+            self.returns.append(mean_return)
         self._maybe_arm(i)
-        return {"iteration": i, "role": self.cusum.role(i), "mean_return": mean_return}
+        return {"iteration": i, "role": self.cusum.role(i), "mean_return": math.nan if mean_return is None else mean_return}
 
     def store(self, payload: Any) -> None:
         """Line 6: keep ``payload`` (the batch and parameters of this iteration) for its test."""
@@ -211,14 +214,17 @@ class NSDSchedule:
             raise RuntimeError(f"no stored batch for iteration {ref}")
         return self._stored.pop(ref)
 
-    def end_iteration(self, record: dict, result=None) -> dict:
+    def end_iteration(self, record: dict, result=None, *, skipped: str | None = None) -> dict:
         """Feed the test ``result`` (role ``"test"``) to the CUSUM; on an alarm, adapt.
 
         Args:
             record: the dict :meth:`begin_iteration` returned.
             result: the change test's outcome (a
                 :class:`~torchrl_nsd.detection.ChangeTestResult`, or anything with ``reject``,
-                ``ess_new`` and ``ess_old``); required at test iterations.
+                ``ess_new`` and ``ess_old``); required at test iterations unless ``skipped``.
+            skipped: why the engine could not test at this test iteration (e.g. too few
+                complete episodes); the test is recorded as ``degenerate`` and ``skipped`` and
+                left out of the CUSUM, like a degenerate one (the engine warns).
 
         Returns:
             The completed record: ``m``, ``alarm``, and at test iterations ``pvalue``,
@@ -228,7 +234,9 @@ class NSDSchedule:
         if i != self.iteration:
             raise RuntimeError(f"end_iteration for iteration {i}, but the schedule is at {self.iteration}")
         alarm = False
-        if record["role"] == "test":
+        if record["role"] == "test" and skipped is not None:
+            record.update(degenerate=True, skipped=str(skipped))
+        elif record["role"] == "test":
             if result is None:
                 raise ValueError(f"iteration {i} is a test iteration: end_iteration needs its change-test result")
             ess = min(float(result.ess_new), float(result.ess_old))

@@ -43,8 +43,6 @@ from __future__ import annotations
 import logging
 import warnings
 from collections.abc import Callable, Sequence
-from contextlib import contextmanager
-from types import SimpleNamespace
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -53,7 +51,6 @@ from torchrl.trainers import TrainerHookBase
 from .._trajectories import batch_mean_return
 from .._validation import check_bool, check_choice, check_key, check_positive_int, check_probability, check_seed
 from ..adaptation import OptimizerReset
-from ..detection import schedule as _schedule_module
 from ..detection.batch_comparison import change_test
 from ..detection.policy_support import check_supported_policy
 from ..detection.schedule import NSDSchedule
@@ -70,18 +67,6 @@ horizon ``T``), the layout of :mod:`torchrl_nsd._trajectories`."""
 
 FEW_EPISODES = 10
 """Below this many complete episodes per batch the detector warns (once) that its tests are weak."""
-
-
-@contextmanager
-def _quiet_degenerate_notice():
-    """Silence the schedule's "degenerate change test" notice for a test skipped for lack of episodes."""
-    filt = logging.Filter()
-    filt.filter = lambda record: "degenerate change test" not in record.getMessage()
-    _schedule_module.logger.addFilter(filt)
-    try:
-        yield
-    finally:
-        _schedule_module.logger.removeFilter(filt)
 
 
 def _as_tensordict(value, batch_size) -> TensorDictBase:
@@ -229,7 +214,6 @@ class NonStationarityDetector(TrainerHookBase):
             keys=self._snapshot_keys(), done_key=estimator.done_key, mask_key=estimator.mask_key,
             first_batch_starts_episodes=check_bool("first_batch_starts_episodes", first_batch_starts_episodes),
         )
-        self._last_mean: float | None = None  # the mean return of the last iteration with episodes
         self._warned: set[str] = set()
 
     # -- views of the schedule -------------------------------------------------------
@@ -329,14 +313,9 @@ class NonStationarityDetector(TrainerHookBase):
                 mean = batch_mean_return(d_i, est.reward_key, est.done_key, est.mask_key)
             except ValueError as err:
                 raise ValueError(f"NSD-RL iteration {self.iteration}: {err}") from None
-        else:  # no complete episode: no mean return (the placeholder leaves the auto rule's list)
-            mean = 0.0 if self._last_mean is None else self._last_mean
+        else:  # no complete episode: no mean return (the auto activation rule skips it)
+            mean = None
         record = self.schedule.begin_iteration(mean)
-        if n:
-            self._last_mean = mean
-        else:
-            self.schedule.returns.pop()
-            record["mean_return"] = float("nan")
         record["episodes"] = n
         result = None
         if record["role"] in ("store", "test") and n < FEW_EPISODES:
@@ -369,9 +348,7 @@ class NonStationarityDetector(TrainerHookBase):
             "CUSUM (this warning is shown once; the history's records say insufficient=True)",
         )
         record["insufficient"] = True
-        with _quiet_degenerate_notice():
-            record = self.schedule.end_iteration(record, SimpleNamespace(reject=False, ess_new=0.0, ess_old=0.0))
-        return self._log(record)
+        return self._log(self.schedule.end_iteration(record, skipped="too few complete episodes"))
 
     __call__ = step
 
@@ -398,7 +375,6 @@ class NonStationarityDetector(TrainerHookBase):
         )
         state["generator"] = self.generator.get_state()
         state["assembler"] = self.assembler.state_dict()  # pending fragments travel with the checkpoint
-        state["last_mean"] = self._last_mean
         if callable(getattr(self.adaptation, "state_dict", None)):
             state["adaptation"] = self.adaptation.state_dict()
         return state
@@ -411,7 +387,6 @@ class NonStationarityDetector(TrainerHookBase):
         self.generator.set_state(state_dict["generator"])
         if "assembler" in state_dict:  # absent from checkpoints written before episodes were assembled
             self.assembler.load_state_dict(state_dict["assembler"])
-        self._last_mean = state_dict.get("last_mean")
         if "adaptation" in state_dict and callable(getattr(self.adaptation, "load_state_dict", None)):
             self.adaptation.load_state_dict(state_dict["adaptation"])
         restore = getattr(self.adaptation, "restore", None)

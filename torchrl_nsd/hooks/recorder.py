@@ -36,13 +36,16 @@ class IterationRecorder(TrainerHookBase):
         self.rows: list[dict] = []
 
     def __call__(self, batch: TensorDictBase) -> dict:
-        ret = batch_mean_return(batch, self.reward_key, self.done_key)
+        rec = self.detector.history[-1] if self.detector is not None and self.detector.history else None
+        if rec is not None and rec["iteration"] == len(self.rows):
+            ret = rec["mean_return"]  # over the detector's complete episodes, in any batch layout
+        else:
+            ret = batch_mean_return(batch, self.reward_key, self.done_key)
         row = {"iteration": len(self.rows), "mean_return": ret}
         drift = batch.get(self.drift_key, None)
         if drift is not None:
             row["drift"] = float(drift.reshape(-1)[0])
-        if self.detector is not None and self.detector.history:
-            rec = self.detector.history[-1]
+        if rec is not None:
             for key in ("role", "m", "pvalue", "statistic", "reject", "ess", "alarm", "lr"):
                 if key in rec:
                     row[key] = rec[key]
