@@ -243,6 +243,13 @@ class TestBatchedEngine:
             tiny_spec(seeds_per_task=0)
 
 
+def test_gpomdp_revision_enters_the_hash_of_tasks_that_terminate_early():
+    mc = SweepSpec(scenarios=[MC], seeds=1).runs()[0].config
+    pend = SweepSpec(scenarios=["pendulum-e0.2-c20-i300"], seeds=1).runs()[0].config
+    assert sweep.config_fingerprint(mc, "batched")["gpomdp_revision"] == sweep.GPOMDP_REVISION == 2
+    assert "gpomdp_revision" not in sweep.config_fingerprint(pend, "batched")  # Pendulum: bitwise unchanged
+
+
 def test_env_revision_enters_the_hash(monkeypatch):
     from torchrl_nsd.envs import VectorMountainCarEnv
 

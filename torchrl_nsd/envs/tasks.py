@@ -29,6 +29,9 @@ class Task:
         drift_index: the observation component the paper's drift perturbs (θ̇, ẋ).
         horizon: the default horizon T (Table 3).
         label: the paper's name of the task.
+        terminates_early: whether an episode can end before the horizon (its G(PO)MDP
+            estimate changed when early termination was made an absorbing state, so the
+            sweep's hash of such a task carries ``gpomdp_revision``).
     """
 
     name: str
@@ -36,6 +39,7 @@ class Task:
     drift_index: int
     horizon: int
     label: str
+    terminates_early: bool = False
 
     @property
     def revision(self) -> int:
@@ -47,6 +51,6 @@ TASKS: dict[str, Task] = {
     t.name: t
     for t in (
         Task("pendulum", VectorPendulumEnv, drift_index=2, horizon=200, label="Pendulum-v0"),
-        Task("mountain_car", VectorMountainCarEnv, drift_index=1, horizon=500, label="Mountain Car"),
+        Task("mountain_car", VectorMountainCarEnv, drift_index=1, horizon=500, label="Mountain Car", terminates_early=True),
     )
 }

@@ -51,6 +51,7 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 RESULT_FORMAT_VERSION = 1
+GPOMDP_REVISION = 2
 """Bump when the meaning or layout of a stored result changes: every hash changes with it."""
 
 ENGINES = ("batched", "trainer")
@@ -95,6 +96,10 @@ def config_fingerprint(cfg: NSDConfig, engine: str = "trainer") -> dict:
     revision = TASKS[cfg.env].revision
     if revision != 1:
         out["env_revision"] = revision
+    if TASKS[cfg.env].terminates_early:
+        # G(PO)MDP revision 2: a terminated trajectory is an absorbing state whose -b_t terms count
+        # (objectives/gpomdp.py); results stored before it are not reused
+        out["gpomdp_revision"] = GPOMDP_REVISION
     return out
 
 
