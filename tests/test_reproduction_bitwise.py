@@ -26,9 +26,11 @@ def _stored(scenario: str, algorithm: str) -> dict[int, dict]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("algorithm", ["nsd_rl", "gpomdp"])
-def test_stored_pendulum_seeds_are_recomputed_bitwise(algorithm):
-    scenario, seeds = "pendulum-e0.2-c20-i200", [3]  # a seed alone equals the seed in a batch
+@pytest.mark.parametrize("scenario, algorithm", [
+    ("pendulum-e0.2-c20-i200", "nsd_rl"), ("pendulum-e0.2-c20-i200", "gpomdp"), ("mountain_car-e0.09-c15-i100", "nsd_rl"),
+])
+def test_stored_seeds_are_recomputed_bitwise(scenario, algorithm):
+    seeds = [3]  # a seed alone equals the seed in a batch
     stored = _stored(scenario, algorithm)
     cfg = SweepSpec(scenarios=[scenario], seeds=seeds, algorithms=[algorithm]).runs()[0].config
     onset = cfg.drift_onset
