@@ -107,6 +107,17 @@ class SeedBatchedRunner:
         cfg: the configuration shared by every seed (``"pendulum"`` or ``"mountain_car"``).
         seeds: distinct seeds (non-negative integers).
         progress: show a tqdm bar over iterations.
+        observers: objects watching (or, for an adaptation of their own, steering) training
+            without changing it: each may define ``bind(runner)``, called once at the end of
+            construction, and must define ``on_iteration(runner, batch)``, called at every
+            iteration after the batch is collected and NSD-RL's schedules have handled it
+            (``runner.schedules[j].history[-1]`` is seed ``j``'s record of this iteration),
+            before the G(PO)MDP update; ``runner.iteration`` is the batch's iteration. The
+            ``batch`` is :meth:`collect`'s dict (rows ``runner.num_seeds`` and beyond are
+            the shadow copy of a lone seed). An observer that only reads leaves every
+            number of the run bitwise unchanged (it must not draw from the runner's
+            generators); the benchmark's detectors
+            (:mod:`torchrl_nsd.experiments.benchmark`) are observers.
 
     Raises:
         ValueError: no seeds, duplicate seeds, a checkpoint path or extra hooks (the
@@ -114,7 +125,7 @@ class SeedBatchedRunner:
             Gaussian.
     """
 
-    def __init__(self, cfg: NSDConfig, seeds: Sequence[int], *, progress: bool = False):
+    def __init__(self, cfg: NSDConfig, seeds: Sequence[int], *, progress: bool = False, observers: Sequence = ()):
         if not isinstance(cfg, NSDConfig):
             raise ValueError(f"cfg must be a NSDConfig, got {type(cfg).__name__}")
         seeds = [check_seed("seed", s) for s in seeds]
@@ -174,6 +185,13 @@ class SeedBatchedRunner:
             self.lr_schedulers.append(lr_sched)
         self.returns: list[list[float]] = [[] for _ in seeds]
         self.iteration = 0
+        self.observers = list(observers)
+        for obs in self.observers:
+            if not callable(getattr(obs, "on_iteration", None)):
+                raise ValueError(f"an observer needs an on_iteration(runner, batch) method, got {obs!r}")
+            bind = getattr(obs, "bind", None)
+            if bind is not None:
+                bind(self)
 
     # ------------------------------------------------------------------ policy
     def _stacked_params(self, seeds_idx: Sequence[int] | None = None) -> dict:
@@ -314,12 +332,14 @@ class SeedBatchedRunner:
         per_traj.mean(-1).sum().backward()
 
     def step(self) -> None:
-        """One learning iteration of every seed: collect, detect, update (Algorithm 1)."""
+        """One learning iteration of every seed: collect, detect, observe, update (Algorithm 1)."""
         batch = self.collect()
         returns = batch["returns"]
         for j, r in enumerate(returns.tolist()):
             self.returns[j].append(r)
         self._detect(batch, batch["params"], returns)  # may reset a seed's Adam, set its lr
+        for obs in self.observers:  # after detection, before the update (see __init__)
+            obs.on_iteration(self, batch)
         self.backward(batch)  # line 21
         for opt in self.optimizers:
             opt.step()

@@ -1,0 +1,221 @@
+"""Detectors and adaptation arms as observers of :class:`~torchrl_nsd.engines.SeedBatchedRunner`.
+
+Every detector of the benchmark sees the very batches NSD-RL sees: it is an *observer* of the
+seed-batched engine (``observers=[...]``; ``on_iteration(runner, batch)`` runs after NSD-RL's own
+schedules handled the batch and before the G(PO)MDP update), so the comparison of detectors is
+exact on identical data:
+
+* :class:`ReturnsTestObserver`: NSD-RL's schedule (an :class:`~torchrl_nsd.detection.NSDSchedule`
+  with the run's k, K, ī and re-arming, windowed CUSUM of Eq. 25–26) over the plain two-sample
+  bootstrap test of the *returns* (:func:`~torchrl_nsd.detection.returns_change_test`) between
+  ``D_i`` and ``D_{i−k}``, instead of the importance-sampling test of Eq. 10;
+* :class:`StreamingObserver`: Page–Hinkley or ADWIN (river) on each seed's per-iteration mean
+  return, armed at ī, paused ``rearm_after`` iterations after an alarm like NSD-RL, on a
+  standardised stream (see :func:`batch_noise_scale`).
+
+The adaptation arms steer training through the same API: :class:`NoAdaptation` (NSD-RL's regime
+learning rate from ī on, never a reset: every detector only observes) and :class:`OracleReset`
+(Adam reset at each true change onset). The paper's arm, ``adam_reset``, is the runner as it is.
+
+Examples:
+    >>> from torchrl_nsd import NSDConfig
+    >>> from torchrl_nsd.engines import SeedBatchedRunner
+    >>> cfg = NSDConfig(iterations=6, num_envs=8, horizon=10, drift_onset=3, activation=0,
+    ...                 window=2, threshold=1, num_resamples=50, progress_bar=False)
+    >>> plain = ReturnsTestObserver()
+    >>> runner = SeedBatchedRunner(cfg, seeds=[0, 1], observers=[NoAdaptation(), plain])
+    >>> _ = runner.run()
+    >>> [len(s.history) for s in plain.schedules], plain.alarms() == [s.detections for s in plain.schedules]
+    ([6, 6], True)
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDict
+
+from ...detection.returns_test import returns_change_test
+from ...detection.schedule import NSDSchedule
+from ...engines.trainer import schedule_kwargs
+
+__all__ = [
+    "NoAdaptation", "OracleReset", "ReturnsTestObserver", "StreamingObserver", "batch_noise_scale",
+    "BOOTSTRAP_SEED_OFFSET",
+]
+
+BOOTSTRAP_SEED_OFFSET = 1 << 32
+"""The plain test's bootstrap generator of seed ``s`` is seeded with ``s + BOOTSTRAP_SEED_OFFSET``
+(its own stream: the runner's generators are never drawn from, so training is unchanged)."""
+
+
+def batch_rows(batch: dict, j: int) -> TensorDict:
+    """Seed ``j``'s ``[N, T]`` trajectories of a runner batch in the layout of :func:`returns_change_test`."""
+    return TensorDict(
+        {"next": {"reward": batch["reward"][j], "done": batch["done"][j]}, "collector": {"mask": batch["mask"][j]}},
+        batch_size=batch["reward"].shape[1:],
+    )
+
+
+def batch_noise_scale(batch: dict) -> torch.Tensor:
+    """Per seed, the standard error of the batch's mean return: ``sd(returns over N) / sqrt(N)``.
+
+    At the regime learning rate consecutive batches are i.i.d. draws of one policy, so this is
+    the standard deviation of the per-iteration mean-return stream: the "measured scale" of
+    the noise model the streaming detectors are calibrated on.
+    """
+    per_traj = (batch["reward"].to(torch.float64) * batch["mask"]).sum(-1)  # [S, N]
+    return per_traj.std(-1) / math.sqrt(per_traj.shape[-1])
+
+
+class ReturnsTestObserver:
+    """The plain returns test under NSD-RL's schedule, one :class:`NSDSchedule` per seed.
+
+    Args:
+        method: ``"bootstrap"`` (the same test as NSD-RL, B = the run's ``num_resamples``) or
+            ``"welch"``.
+        name: the detector's name in the results.
+
+    The window k, threshold K, activation ī and re-arming come from the runner's config
+    (:func:`~torchrl_nsd.engines.trainer.schedule_kwargs`), α and B too; the schedules have no
+    callbacks (the plain test never adapts).
+    """
+
+    def __init__(self, *, method: str = "bootstrap", name: str = "returns_test"):
+        self.method, self.name = method, name
+        self.schedules: list[NSDSchedule] = []
+        self.generators: list[torch.Generator] = []
+
+    def bind(self, runner) -> None:
+        cfg = runner.cfg
+        self.alpha, self.num_resamples = cfg.alpha, cfg.num_resamples
+        self.schedules = [NSDSchedule(**schedule_kwargs(cfg)) for _ in range(runner.num_seeds)]
+        self.generators = [torch.Generator().manual_seed(s + BOOTSTRAP_SEED_OFFSET) for s in runner.seeds[: runner.num_seeds]]
+
+    def on_iteration(self, runner, batch: dict) -> None:
+        records, testing = [], []
+        for j, sched in enumerate(self.schedules):
+            rec = sched.begin_iteration(float(batch["returns"][j]))
+            if rec["role"] == "store":
+                sched.store(batch_rows(batch, j).clone())
+            elif rec["role"] == "test":
+                testing.append(j)
+            records.append(rec)
+        results = {}
+        if testing:
+            new = torch.stack([batch_rows(batch, j) for j in testing])
+            old = torch.stack([self.schedules[j].reference() for j in testing])
+            res = returns_change_test(new, old, alpha=self.alpha, num_resamples=self.num_resamples,
+                                      generator=[self.generators[j] for j in testing], method=self.method)
+            results = {j: res[q] for q, j in enumerate(testing)}
+        for j, (sched, rec) in enumerate(zip(self.schedules, records)):
+            sched.end_iteration(rec, results.get(j))
+
+    def alarms(self) -> list[list[int]]:
+        """Per seed, the alarm iterations."""
+        return [list(s.detections) for s in self.schedules]
+
+
+class StreamingObserver:
+    """A river detector (Page–Hinkley, ADWIN) on each seed's standardised mean-return stream.
+
+    Args:
+        detector_cls: :class:`~torchrl_nsd.detection.PageHinkleyDetector` or
+            :class:`~torchrl_nsd.detection.ADWINDetector`.
+        params: its parameters (e.g. the calibrated ``threshold`` / ``delta``).
+        name: the detector's name in the results.
+        value_scale: the stream fed is ``value_scale * R_i / σ`` (σ: :func:`batch_noise_scale`
+            of the last batch before ī, of the batch at ī when ī = 0), i.e. Gaussian noise of
+            standard deviation ``value_scale`` on a stationary run, the noise model of the
+            calibration.
+
+    From ī on, each seed's detector is fed one value per iteration; after an alarm at ``i``
+    it is silent until ``i + rearm_after`` (the run's), then starts afresh, as NSD-RL re-arms.
+    """
+
+    def __init__(self, detector_cls, params: dict, *, name: str, value_scale: float = 1.0):
+        self.detector_cls, self.params, self.name, self.value_scale = detector_cls, dict(params), name, float(value_scale)
+
+    def bind(self, runner) -> None:
+        cfg, n = runner.cfg, runner.num_seeds
+        self.activation, self.rearm_after = cfg.activation, cfg.rearm_after
+        if not isinstance(self.activation, int):
+            raise ValueError("StreamingObserver needs a fixed activation iteration, not 'auto'")
+        self.detectors = [None] * n
+        self.resume = [self.activation] * n
+        self.scale: torch.Tensor | None = None
+        self._last_scale: torch.Tensor | None = None
+        self.values: list[list[float]] = [[] for _ in range(n)]
+        self._alarms: list[list[int]] = [[] for _ in range(n)]
+
+    def on_iteration(self, runner, batch: dict) -> None:
+        i, n = runner.iteration, len(self.detectors)
+        if i < self.activation:
+            self._last_scale = batch_noise_scale(batch)[:n]
+            return
+        if self.scale is None:
+            self.scale = self._last_scale if self._last_scale is not None else batch_noise_scale(batch)[:n]
+        returns = batch["returns"].tolist()
+        for j in range(n):
+            if i < self.resume[j]:
+                continue
+            if self.detectors[j] is None:
+                self.detectors[j] = self.detector_cls(**self.params)
+            value = self.value_scale * returns[j] / max(float(self.scale[j]), 1e-12)
+            self.values[j].append(value)
+            if self.detectors[j].update(value):
+                self._alarms[j].append(i)
+                self.detectors[j], self.resume[j] = None, i + self.rearm_after
+
+    def alarms(self) -> list[list[int]]:
+        """Per seed, the alarm iterations."""
+        return [list(a) for a in self._alarms]
+
+
+class NoAdaptation:
+    """Arm ``"none"``: NSD-RL's regime learning rate from ī on, and no Adam reset on its alarms."""
+
+    name = "none"
+
+    def bind(self, runner) -> None:
+        for sched in runner.schedules:
+            if sched is None:
+                raise ValueError("the adaptation arms need NSDConfig(detector=True)")
+            sched.on_alarm = []
+
+    def on_iteration(self, runner, batch: dict) -> None:
+        pass
+
+
+class OracleReset:
+    """Arm ``"oracle_reset"``: the paper's adaptation triggered at the true change onsets.
+
+    At ī the regime learning rate; at each onset ``c`` Adam's state is erased and the
+    adaptation learning rate restored (``OptimizerReset.on_alarm``), and the regime learning
+    rate returns at ``c + rearm_after`` (when NSD-RL would re-arm). NSD-RL's own schedule keeps
+    running and recording, without callbacks.
+
+    Args:
+        onsets: the iterations at which the environment changes.
+    """
+
+    name = "oracle_reset"
+
+    def __init__(self, onsets):
+        self.onsets = sorted(int(c) for c in onsets)
+
+    def bind(self, runner) -> None:
+        NoAdaptation().bind(runner)
+        for sched in runner.schedules:
+            sched.on_arm = []
+        cfg = runner.cfg
+        self.activation = cfg.activation
+        self.rearm = {c + cfg.rearm_after for c in self.onsets} - set(self.onsets)
+
+    def on_iteration(self, runner, batch: dict) -> None:
+        i = runner.iteration
+        for adapt in runner.adaptations:
+            if i in self.onsets:
+                adapt.on_alarm(i)
+            elif i == self.activation or i in self.rearm:
+                adapt.on_arm(i)

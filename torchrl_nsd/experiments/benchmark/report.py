@@ -1,0 +1,158 @@
+"""The benchmark's tables and figure: ``results.csv``, ``results.md``, ``delay.png``."""
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+from ...detection.cusum import arl0
+from .metrics import regret, score_alarms, simulate_cusum_false_alarms, simulate_stream_false_alarms
+from .run import _STREAMING, DETECTORS, BenchmarkSpec
+
+__all__ = ["COLUMNS", "result_rows", "write_csv", "write_markdown", "plot_delays"]
+
+COLUMNS = ("scenario", "detector", "adaptation", "change", "onset", "runs", "fpr", "fnr", "delay_mean", "delay_sd",
+           "false_alarms_per_1000", "false_alarms_per_1000_theory", "regret", "test_agreement")
+
+
+def _agreement(records: list[dict]) -> float:
+    """Fraction of the iterations both NSD-RL and the plain test tested where they decided alike."""
+    same = total = 0
+    for rec in records:
+        nsd = dict((i, r) for i, r in rec["tests"]["nsd_rl"])
+        for i, r in rec["tests"]["returns_test"]:
+            if i in nsd:
+                total += 1
+                same += nsd[i] == r
+    return same / total if total else math.nan
+
+
+def _theory(detector: str, scenario, task, length: int) -> float:
+    if length <= 0:
+        return math.nan
+    cfg = task.config()
+    if detector in ("nsd_rl", "returns_test"):
+        return simulate_cusum_false_alarms(length, window=cfg.window, threshold=cfg.threshold, alpha=cfg.alpha,
+                                           rearm_after=cfg.rearm_after, reps=1000)[0]
+    cal = task.calibration.get(detector)
+    if cal is None:
+        return math.nan
+    return simulate_stream_false_alarms(_STREAMING[detector][0], cal["params"], length, rearm_after=cfg.rearm_after, reps=300)[0]
+
+
+def result_rows(spec: BenchmarkSpec, tasks: list, results: list) -> list[dict]:
+    """One row per scenario × detector × adaptation × change (:mod:`.metrics` definitions)."""
+    by = {}
+    for task, res in zip(tasks, results):
+        if res is not None:
+            entry = by.setdefault((task.scenario.name, task.arm), {"task": task, "records": []})
+            entry["records"].extend(res["records"])
+    rows, theory_cache = [], {}
+    for name, scenario in spec.scenario_map().items():
+        oracle = by.get((name, "oracle_reset"))
+        for arm in scenario.arms:
+            entry = by.get((name, arm))
+            if entry is None:
+                continue
+            task, records = entry["task"], sorted(entry["records"], key=lambda r: r["seed"])
+            iterations = task.config().iterations
+            gaps = [math.nan] * max(1, len(scenario.changes))
+            if oracle is not None and scenario.changes:
+                ref = {r["seed"]: r["returns"] for r in oracle["records"]}
+                paired = [r for r in records if r["seed"] in ref]
+                gaps = regret([r["returns"] for r in paired], [ref[r["seed"]] for r in paired],
+                              changes=scenario.changes, iterations=iterations, horizon=spec.horizon)
+            detectors = DETECTORS if arm == "none" else ("nsd_rl",)
+            if arm == "oracle_reset":
+                detectors = ("oracle",)
+            for det in detectors:
+                alarms = [list(scenario.changes) if det == "oracle" else r["alarms"][det] for r in records]
+                scored = score_alarms(alarms, changes=scenario.changes, activation=scenario.activation,
+                                      iterations=iterations, horizon=spec.horizon)
+                length = (scenario.changes[0] if scenario.changes else iterations) - scenario.activation
+                key = (det, name, length)
+                if det != "oracle" and key not in theory_cache:
+                    theory_cache[key] = _theory(det, scenario, task, length)
+                for row, gap in zip(scored, gaps):
+                    rows.append({
+                        "scenario": name, "detector": det, "adaptation": arm, "runs": len(records), **row,
+                        "false_alarms_per_1000_theory": theory_cache.get(key, math.nan),
+                        "regret": gap, "test_agreement": _agreement(records) if det == "returns_test" else math.nan,
+                    })
+    return rows
+
+
+def _fmt(value) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return "" if math.isnan(value) else f"{value:.4g}"
+    return str(value)
+
+
+def write_csv(rows: list[dict], path: str | Path) -> Path:
+    path = Path(path)
+    with open(path, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=COLUMNS)
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({c: _fmt(row.get(c)) for c in COLUMNS})
+    return path
+
+
+def markdown_table(rows: list[dict]) -> str:
+    head = ("scenario", "detector", "adaptation", "change", "runs", "fpr", "fnr", "delay_mean", "delay_sd",
+            "false_alarms_per_1000", "false_alarms_per_1000_theory", "regret", "test_agreement")
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(_fmt(r.get(c)) for c in head) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def write_markdown(rows: list[dict], path: str | Path, *, header: str = "", reading: str = "") -> Path:
+    path = Path(path)
+    path.write_text(f"{header}\n\n{markdown_table(rows)}\n\n{reading}\n".lstrip())
+    return path
+
+
+def plot_delays(rows: list[dict], path: str | Path) -> Path | None:
+    """Mean detection delay (± sd) per scenario and change, one bar per detector (arm ``none``)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sel = [r for r in rows if r["adaptation"] == "none" and r["change"]]
+    if not sel:
+        return None
+    groups = list(dict.fromkeys((r["scenario"], r["change"]) for r in sel))
+    fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(groups)), 4))
+    width = 0.8 / len(DETECTORS)
+    for d, det in enumerate(DETECTORS):
+        means, sds, miss = [], [], []
+        for g in groups:
+            row = next((r for r in sel if (r["scenario"], r["change"]) == g and r["detector"] == det), None)
+            means.append(row["delay_mean"] if row else math.nan)
+            sds.append(row["delay_sd"] if row and not math.isnan(row["delay_sd"]) else 0.0)
+            miss.append(row["fnr"] if row else math.nan)
+        xs = [i + (d - (len(DETECTORS) - 1) / 2) * width for i in range(len(groups))]
+        ax.bar(xs, [0 if math.isnan(m) else m for m in means], width, yerr=sds, label=det, capsize=2)
+        for x, m, f in zip(xs, means, miss):
+            if not math.isnan(f) and f > 0:
+                ax.text(x, (0 if math.isnan(m) else m) + 0.5, f"{f:.0%}", ha="center", va="bottom", fontsize=6, rotation=90)
+    ax.set_xticks(range(len(groups)))
+    ax.set_xticklabels([f"{s.replace('pendulum-', 'p-').replace('mountain_car-', 'mc-')}\n#{c}" for s, c in groups], fontsize=7)
+    ax.set_ylabel("detection delay (iterations)")
+    ax.set_title("Detection delay, arm 'none' (labels: fraction missed)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def calibration_note(spec: BenchmarkSpec) -> str:
+    """One line per (K, α): ARL0 in tests and the streaming detectors' target in iterations."""
+    return "\n".join(
+        f"- K = {k}, α = {a}: ARL0 = {arl0(k, a):g} tests (Eq. 27) → target {2 * arl0(k, a):g} iterations"
+        for k, a, _ in sorted(spec.calibration_keys())
+    )
