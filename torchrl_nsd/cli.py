@@ -1,5 +1,5 @@
 """Command line: ``torchrl-nsd detect`` (one drifting run), ``torchrl-nsd tables`` (Tables 1–2) and
-``torchrl-nsd reproduce`` (Table 4 and Figure 1)."""
+``torchrl-nsd reproduce`` (Table 4 and Figure 1) and ``torchrl-nsd benchmark`` (change detectors compared)."""
 from __future__ import annotations
 
 import argparse
@@ -69,6 +69,44 @@ def _add_reproduce(sub):
                         "configuration and algorithm at the paper's 50 seeds)")
     p.add_argument("--no-plots", action="store_true", help="skip Figure 1")
     p.add_argument("--no-progress", action="store_true")
+
+
+def _add_benchmark(sub):
+    p = sub.add_parser("benchmark", help="change-detection benchmark: NSD-RL vs a plain returns test, Page-Hinkley, ADWIN")
+    p.add_argument("--quick", action="store_true", help="pipeline-check scale (minutes on 2 cores)")
+    p.add_argument("--seeds", type=int, default=None, help="seeds per scenario and arm (default 20, quick 2)")
+    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: all cores; 0: in-process)")
+    p.add_argument("--out", default="docs/benchmark", help="output folder (results.csv, results.md, delay.png, runs/)")
+    p.add_argument("--scenarios", nargs="+", default=None, metavar="NAME", help="scenario names (default all)")
+    p.add_argument("--horizon", type=int, default=50, help="iterations after a change within which an alarm counts")
+    p.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE", type=_override,
+                   help="override NSDConfig fields of every run, e.g. --set num_envs=20 horizon=50")
+    p.add_argument("--no-plots", action="store_true", help="skip the delay figure")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _benchmark(args) -> int:
+    import time
+
+    from .experiments.benchmark import BenchmarkSpec, run_benchmark
+
+    start = time.perf_counter()
+    seeds = args.seeds if args.seeds is not None else (2 if args.quick else 20)
+    spec = BenchmarkSpec(scenarios=args.scenarios, seeds=seeds, quick=args.quick, overrides=dict(args.set),
+                         horizon=args.horizon, seeds_per_task=max(1, seeds))
+    rep = run_benchmark(spec, args.out, workers=args.workers, progress=not args.no_progress, plots=not args.no_plots)
+    print()
+    print(rep.files["md"].read_text())
+    print(f"{rep.executed} tasks computed, {rep.skipped} already done, {len(rep.errors)} failed")
+    for name in ("csv", "md", "figure", "calibration"):
+        if rep.files.get(name) is not None:
+            print(f"{name}: {rep.files[name]}")
+    print(f"elapsed: {time.perf_counter() - start:.1f} s")
+    if rep.errors:
+        for key, err in rep.errors.items():
+            print(f"task {key} failed:\n{err}", file=sys.stderr)
+        return 1
+    return 0
 
 
 def _override(text: str) -> tuple[str, object]:
@@ -157,9 +195,10 @@ def main(argv=None) -> int:
     _add_detect(sub)
     _add_tables(sub)
     _add_reproduce(sub)
+    _add_benchmark(sub)
     args = parser.parse_args(argv)
     try:
-        return {"detect": _detect, "tables": _tables, "reproduce": _reproduce}[args.command](args)
+        return {"detect": _detect, "tables": _tables, "reproduce": _reproduce, "benchmark": _benchmark}[args.command](args)
     except ValueError as err:
         parser.error(str(err))
     return 2

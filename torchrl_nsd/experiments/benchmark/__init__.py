@@ -74,7 +74,7 @@ def compare_to_plain_test(rows: list[dict]) -> list[str]:
             continue
         verdict = _better(r, p)
         lines.append(
-            f"- {r['scenario']} change {r['change']}: NSD-RL {verdict} than the plain test "
+            f"- {r['scenario']} change {r['change']}: NSD-RL {verdict} {'as' if verdict == 'same' else 'than'} the plain test "
             f"(missed {r['fnr']:.0%} vs {p['fnr']:.0%}, delay {r['delay_mean']:.3g} vs {p['delay_mean']:.3g}; "
             f"same decision on {p['test_agreement']:.1%} of common tests)")
     return lines

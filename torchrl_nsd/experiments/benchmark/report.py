@@ -144,8 +144,7 @@ def plot_delays(rows: list[dict], path: str | Path) -> Path | None:
     ax.set_ylabel("detection delay (iterations)")
     ax.set_title("Detection delay, arm 'none' (labels: fraction missed)")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
     return Path(path)
 
