@@ -74,7 +74,7 @@ def _add_reproduce(sub):
 def _add_benchmark(sub):
     p = sub.add_parser("benchmark", help="change-detection benchmark: NSD-RL vs a plain returns test, Page-Hinkley, ADWIN")
     p.add_argument("--quick", action="store_true", help="pipeline-check scale (minutes on 2 cores)")
-    p.add_argument("--seeds", type=int, default=None, help="seeds per scenario and arm (default 20, quick 2)")
+    p.add_argument("--seeds", type=int, default=None, help="seeds per scenario and arm (default 10, quick 2)")
     p.add_argument("--workers", type=int, default=None, help="local worker processes (default: all cores; 0: in-process)")
     p.add_argument("--out", default="docs/benchmark", help="output folder (results.csv, results.md, delay.png, runs/)")
     p.add_argument("--scenarios", nargs="+", default=None, metavar="NAME", help="scenario names (default all)")
@@ -91,7 +91,7 @@ def _benchmark(args) -> int:
     from .experiments.benchmark import BenchmarkSpec, run_benchmark
 
     start = time.perf_counter()
-    seeds = args.seeds if args.seeds is not None else (2 if args.quick else 20)
+    seeds = args.seeds if args.seeds is not None else (2 if args.quick else 10)
     spec = BenchmarkSpec(scenarios=args.scenarios, seeds=seeds, quick=args.quick, overrides=dict(args.set),
                          horizon=args.horizon, seeds_per_task=max(1, seeds))
     rep = run_benchmark(spec, args.out, workers=args.workers, progress=not args.no_progress, plots=not args.no_plots)

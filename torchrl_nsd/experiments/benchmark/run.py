@@ -118,7 +118,7 @@ class BenchmarkSpec:
     """
 
     scenarios: Sequence[str] | None = None
-    seeds: int | Sequence[int] = 20
+    seeds: int | Sequence[int] = 10
     quick: bool = False
     overrides: dict = field(default_factory=dict)
     horizon: int = 50
