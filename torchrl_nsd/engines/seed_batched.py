@@ -53,12 +53,14 @@ from tensordict import TensorDict
 from tensordict.nn import AddStateIndependentNormalScale
 from torch import nn
 from torch.func import functional_call, vmap
+from torchrl.envs.utils import ExplorationType
 from torchrl.modules import MLP, IndependentNormal
 
 from .._trajectories import first_episode_mask
 from .._trajectories import mean_return
 from .._validation import check_seed
 from ..adaptation import OptimizerReset
+from ..collectors._policy import _PolicyPlan
 from ..collectors.rollout import BatchDrift, rollout_steps, split_env
 from ..detection.batch_comparison import change_test_from_distributions
 from ..detection.schedule import NSDSchedule
@@ -156,14 +158,21 @@ class SeedBatchedRunner:
                 self.noise.append(g)
         self.base, drifts = split_env(self.envs[0])
         self.drift = drifts  # every seed's drift follows the same iteration clock
-        actor = self.policies[0]
-        self.net = actor.module[0].module  # nn.Sequential(MLP, AddStateIndependentNormalScale)
+        # the policy as plain-tensor calls, as the TensorRolloutCollector runs it: one nn.Module
+        # mapping the observation to (loc, scale) of a Gaussian
+        plans = [_PolicyPlan(p, ExplorationType.RANDOM) for p in self.policies]
+        plan = plans[0]
+        if not plan.lean or len(plan.steps) != 1 or plan.steps[0][1] != ["observation"] or (
+            plan.steps[0][2] != [plan.loc_key, plan.scale_key]
+        ):
+            raise ValueError("SeedBatchedRunner supports Gaussian (IndependentNormal) policies of one module "
+                             "observation -> (loc, scale) only")
+        self._nets = [pl.steps[0][0] for pl in plans]  # each seed's nn.Module (its parameters)
+        self.net = self._nets[0]  # the architecture (nn.Sequential(MLP, AddStateIndependentNormalScale))
         self._state_independent_scale = (
             isinstance(self.net, nn.Sequential) and len(self.net) == 2
             and type(self.net[1]) is AddStateIndependentNormalScale
         )
-        if actor.module[-1].distribution_class is not IndependentNormal:
-            raise ValueError("SeedBatchedRunner supports Gaussian (IndependentNormal) policies only")
         # Algorithm 1 per seed: the schedule (it holds the stored batches), the adaptation of
         # this seed's Adam and the seed's bootstrap stream, as NonStationarityDetector has them
         self.schedules: list[NSDSchedule | None] = []
@@ -196,7 +205,7 @@ class SeedBatchedRunner:
     # ------------------------------------------------------------------ policy
     def _stacked_params(self, seeds_idx: Sequence[int] | None = None) -> dict:
         idx = range(len(self.seeds)) if seeds_idx is None else seeds_idx
-        named = [dict(self.policies[j].module[0].module.named_parameters()) for j in idx]
+        named = [dict(self._nets[j].named_parameters()) for j in idx]
         return {k: torch.stack([p[k] for p in named]) for k in named[0]}
 
     def _dist_params(self, params: dict, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -208,7 +217,7 @@ class SeedBatchedRunner:
 
     def _scale(self, params: dict, shape: torch.Size) -> torch.Tensor:
         """The state-independent scale of every seed, expanded to ``shape`` (``[S, ..., d]``)."""
-        probe = torch.zeros((shape[0], 1, shape[-1]), dtype=params["1.state_independent_scale"].dtype)
+        probe = torch.zeros((shape[0], 1, shape[-1]), dtype=next(self.net[1].parameters()).dtype)
         scale = _stacked_forward(self.net[1], params, probe, "1.")[1]  # [S, 1, d]
         return scale.reshape(shape[0], *(1,) * (len(shape) - 2), shape[-1]).expand(shape)
 
