@@ -83,14 +83,8 @@ class VectorMountainCarEnv(VectorControlEnv):
     reward ``-1 + h(x_{t+1})``, terminated at ``x >= 0.45``, truncated after
     ``max_steps``. See the module docstring for the equations and the choices made.
 
-    Args:
-        num_envs: batch size ``N`` (paper: 100).
-        max_steps: horizon (paper: 500).
-
-    Keyword Args:
-        device: torch device.
-        dtype: ``torch.float32`` (default) or ``torch.float64``.
-        seed: seed of the env's generator (``None``: drawn from torch's global RNG).
+    Arguments as :class:`VectorControlEnv` (``num_envs``, ``max_steps``, ``device``, ``dtype``,
+    ``seed``); the paper's batch is ``num_envs=100`` and its horizon ``max_steps=500``.
 
     Examples:
         >>> env = VectorMountainCarEnv(num_envs=3, seed=0)

@@ -286,14 +286,8 @@ class VectorPendulumEnv(VectorControlEnv):
     truncated after ``max_steps`` steps. Reset: ``theta ~ U(-pi, pi)``,
     ``theta_dot ~ U(-1, 1)``. Dynamics and reward are in the module docstring.
 
-    Args:
-        num_envs: batch size ``N`` (paper: 100).
-        max_steps: horizon (paper: 200).
-
-    Keyword Args:
-        device: torch device.
-        dtype: ``torch.float32`` (default) or ``torch.float64``.
-        seed: seed of the env's generator (``None``: drawn from torch's global RNG).
+    Arguments as :class:`VectorControlEnv` (``num_envs``, ``max_steps``, ``device``, ``dtype``,
+    ``seed``); the paper's batch is ``num_envs=100`` and its horizon ``max_steps=200``.
 
     Examples:
         >>> env = VectorPendulumEnv(num_envs=4, seed=0)
