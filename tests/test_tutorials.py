@@ -17,7 +17,8 @@ nbclient = pytest.importorskip("nbclient")
 TUTORIALS = Path(__file__).resolve().parents[1] / "tutorials"
 NOTEBOOKS = sorted(TUTORIALS.glob("[0-9]*.ipynb"))
 # figures each tutorial must render (plt.show() -> image/png display data)
-MIN_FIGURES = {"01_drift_on_any_env": 4, "02_nsd_in_your_trainer": 1, "03_reproduce_the_paper": 1}
+MIN_FIGURES = {"01_drift_on_any_env": 4, "02_nsd_in_your_trainer": 1, "03_reproduce_the_paper": 1,
+               "04_ppo_with_nsd": 3}
 
 
 def _cells(nb):

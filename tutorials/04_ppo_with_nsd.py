@@ -7,7 +7,7 @@
 #       extension: .py
 #       format_name: percent
 #       format_version: '1.3'
-#       jupytext_version: 1.19.7
+#       jupytext_version: 1.19.8
 #   kernelspec:
 #     display_name: Python 3 (ipykernel)
 #     language: python
@@ -65,6 +65,8 @@ else:
     # ~2 minutes on a busy 2-core machine: PPO learns for 80 iterations, then the detector arms
     ITERATIONS, ACTIVATION, ONSET, WINDOW, K, B, REARM, EPOCHS = 150, 80, 105, 10, 3, 500, 20, 10
 ALPHA, MINIBATCH, LR = 0.05, 256, 1e-3
+STEPS_PER_ITERATION = EPOCHS * -(-N_ENVS * FRAMES // MINIBATCH)  # PPO's optimizer steps per batch
+REGIME_LR = 1e-5 / STEPS_PER_ITERATION  # the paper's 1e-5 is for one step per batch (see section 3)
 
 # %% [markdown]
 # ## 1. The task, and why its episodes end at random times
@@ -80,14 +82,16 @@ ALPHA, MINIBATCH, LR = 0.05, 256, 1e-3
 # episode at all. The cell below counts the complete episodes per batch for that layout. With it,
 # the detector's test iterations whose batch (or the batch k iterations before) holds no episode
 # are skipped: they are recorded with `insufficient=True` and stay out of the CUSUM, with one
-# warning. Only about one iteration in eight could carry a test, and only when k is a multiple of
-# the period, so detection would take many times longer.
+# warning. Only the rare test iterations for which batch i *and* batch i − k both hold episode
+# ends (fewer than one in eight) would test anything, so detection would take many times longer.
 #
 # The usual remedy is to make resets happen at different times. Here each env ends (truncates)
 # its episode after 40 + Geometric(0.2) steps (45 on average, at most 200): a five-line gymnasium
 # wrapper. It is still one task for every env (the same dynamics, reward and horizon
 # distribution), so the episodes that end in a batch are distributed like any episode, and about
-# `N_ENVS × FRAMES / 45` of them end in every batch. (Envs with *different fixed* horizons would
+# `N_ENVS × FRAMES / 45` of them end in every batch once the resets have spread out (the first
+# episodes still end close together, as the plot shows: one more reason to arm the detector after
+# a warm-up). (Envs with *different fixed* horizons would
 # not do: which envs complete in iteration i would depend on i.) PPO's `GAE` bootstraps through
 # a truncation from the value of the next state, so the random end does not bias its advantages.
 #
@@ -206,13 +210,20 @@ collector = Collector(env, actor, frames_per_batch=N_ENVS * FRAMES, total_frames
 # `NonStationarityDetector(actor, optimizer=[actor_opt, critic_opt], ...)` takes both optimizers.
 #
 # * **While armed** (from iteration `ACTIVATION` on) the *policy's* parameter groups learn at the
-#   regime learning rate (1e-5, the paper's value): every PPO step still runs, but the actor barely
+#   regime learning rate (`REGIME_LR`, see below): every PPO step still runs, but the actor barely
 #   moves. This is what makes the test powerful: π_{θ_i} and π_{θ_{i−k}} are nearly the same
 #   policy, π_μ sits between them, the importance weights stay close to 1 and the effective sample
 #   size stays close to the number of episodes. A change in the estimated returns then cannot come
 #   from learning: it comes from the environment. The price is that PPO does not improve the policy
 #   while armed, so arm once it has converged (a fixed iteration here; `activation="auto"` arms when
 #   the mean return has settled).
+# * The regime rate is per **optimizer step**. The paper's G(PO)MDP takes one Adam step per batch;
+#   PPO takes `EPOCHS × minibatches` of them (60 in the full mode), and Adam moves every parameter by
+#   about the learning rate at each step, whatever the gradient's size. So this tutorial divides the
+#   paper's 1e-5 by the number of steps per batch (`REGIME_LR`). Measured here: with 1e-5 per step the
+#   actor drifted enough within k iterations that the effective sample size of the tests fell to
+#   about half the episodes (15–27 of 31–37) and the run did not detect the change within 150
+#   iterations; with 1e-5 / 60 it stays at the number of episodes and the change is found.
 # * The critic's groups hold no policy parameter and keep their learning rate: the critic goes on
 #   fitting values, which changes no action.
 # * **On an alarm** the state of *every* optimizer is erased (Adam's moments and step counts; the
@@ -222,9 +233,10 @@ collector = Collector(env, actor, frames_per_batch=N_ENVS * FRAMES, total_frames
 
 # %%
 detector = NonStationarityDetector(actor, optimizer=[actor_opt, critic_opt], window=WINDOW, alpha=ALPHA,
-                                   threshold=K, num_resamples=B, activation=ACTIVATION, regime_lr=1e-5,
+                                   threshold=K, num_resamples=B, activation=ACTIVATION, regime_lr=REGIME_LR,
                                    rearm_after=REARM)
 print(f"window k = {WINDOW}, threshold K = {K}, alpha = {ALPHA}, armed at iteration {ACTIVATION}, onset i* = {ONSET}")
+print(f"{STEPS_PER_ITERATION} PPO steps per batch: regime learning rate {REGIME_LR:.1e} per step (1e-5 per batch)")
 print(f"expected tests to a false alarm (ARL0, Eq. 27): {arl0(K, ALPHA):.0f}; "
       f"expected delay with power 0.8: {expected_delay(K, 0.8):.1f} tests")
 print("learning rates restored on an alarm (per optimizer, the policy's groups):", detector.adaptation.adapt_lrs)
@@ -277,11 +289,15 @@ print(f"{ITERATIONS} iterations ({ITERATIONS * N_ENVS * FRAMES} steps) in {elaps
 # size of the importance weights (at most the number of episodes). After an alarm m restarts at 0,
 # and that is the value recorded at the alarm iteration.
 #
-# Measured here in the full mode (`jupyter nbconvert --execute` without `NSD_TUTORIAL_FAST`, a busy
-# 2-core machine): PPO's mean return rose from about −270 to about −150 by iteration 80, the ramp
-# started at i* = 105, and the detector alarmed at iteration **115** (a delay of 10 iterations,
-# 3 rejections in 6 tests), in about 120 s for the whole loop. The FAST run of the test suite
-# (K = 1, 30 iterations) finishes in about 20 s and its alarm may be false.
+# The first test after arming has a lower effective sample size: the episodes of its reference
+# batch began before the detector armed, partly collected by parameters that still moved fast.
+#
+# Measured here in the full mode (`MPLBACKEND=Agg python tutorials/04_ppo_with_nsd.py`, the
+# notebook's code, on a busy 2-core machine): PPO's mean return rose from about −270 to about −155 by
+# iteration 70 and stayed there, the detector armed at 80, the ramp started at i* = 105, and the
+# detector alarmed at iteration **114** (a delay of 9 iterations: rejections at 112, 113 and 114),
+# with 150 iterations (230 400 steps) in 85 s. The FAST run of the test suite (K = 1, 30 iterations)
+# takes about 20 s and its alarm may be a false one.
 
 # %%
 h = detector.history
@@ -329,17 +345,17 @@ plt.show()
 # At the alarm, inside `detector.step`, both Adams lost their state (step counts back to 0, moments
 # erased; they are re-created at the next PPO step) and the actor's learning rate went from the
 # regime rate back to `LR`; the critic's never changed. `rearm_after` iterations later the
-# detector re-armed and the actor's rate dropped to 1e-5 again.
+# detector re-armed and the actor's rate dropped to `REGIME_LR` again.
 
 # %%
 if detector.detections:
     d = detector.detections[0]
     for name in ("actor", "critic"):
-        print(f"{name:>6}: learning rate {trace[d - 1][name + '_lr']:.0e} -> {trace[d][name + '_lr']:.0e}, "
+        print(f"{name:>6}: learning rate {trace[d - 1][name + '_lr']:.1e} -> {trace[d][name + '_lr']:.1e}, "
               f"Adam steps {trace[d - 1][name + '_steps']} -> {trace[d][name + '_steps']} (at iteration {d}), "
               f"then {trace[d + 1][name + '_steps'] if d + 1 < len(trace) else 'n/a'}")
     rearm = next((r["iteration"] for r in h[d + 1:] if r["role"] != "idle"), None)
-    print(f"re-armed at iteration {rearm}" + (f" with actor learning rate {trace[rearm]['actor_lr']:.0e}" if rearm is not None else " (after the run)"))
+    print(f"re-armed at iteration {rearm}" + (f" with actor learning rate {trace[rearm]['actor_lr']:.1e}" if rearm is not None else " (after the run)"))
 else:
     print("no detection in this run")
 
@@ -371,4 +387,6 @@ plt.show()
 # * A step change is seen only by the tests that compare a batch after it with a batch before it;
 #   a change that keeps moving for a while (the ramp here, the paper's drifts) is seen by every
 #   window it spans.
-# * Arm after PPO has converged: while armed the policy learns at the regime rate.
+# * Arm after PPO has converged: while armed the policy learns at the regime rate, and set that
+#   rate per optimizer step (divide by PPO's steps per batch); watch the `ess` of the tests: far
+#   below the number of episodes, the actor moves too much between i − k and i.
