@@ -62,7 +62,7 @@ if FAST:
     # adaptation below runs in seconds; its alarm may well be a false one
     ITERATIONS, ACTIVATION, ONSET, WINDOW, K, B, REARM, EPOCHS = 30, 8, 16, 4, 1, 300, 6, 4
 else:
-    # ~2 minutes on a busy 2-core machine: PPO learns for 80 iterations, then the detector arms
+    # ~1.5 minutes on a busy 2-core machine: PPO learns for 80 iterations, then the detector arms
     ITERATIONS, ACTIVATION, ONSET, WINDOW, K, B, REARM, EPOCHS = 150, 80, 105, 10, 3, 500, 20, 10
 ALPHA, MINIBATCH, LR = 0.05, 256, 1e-3
 STEPS_PER_ITERATION = EPOCHS * -(-N_ENVS * FRAMES // MINIBATCH)  # PPO's optimizer steps per batch
@@ -146,7 +146,8 @@ ax.step(range(len(lockstep)), lockstep, where="mid", label="Pendulum-v1, fixed 2
 ax.step(range(len(desynced)), desynced, where="mid", label="40 + Geometric(0.2) steps: resets spread out")
 ax.set_xlabel(f"batch (8 envs × {FRAMES} steps)")
 ax.set_ylabel("complete episodes")
-ax.legend(fontsize=8)
+ax.set_ylim(-0.5, 1.6 * max(lockstep + desynced))
+ax.legend(fontsize=8, loc="upper right")
 fig.tight_layout()
 plt.show()
 
@@ -296,8 +297,8 @@ print(f"{ITERATIONS} iterations ({ITERATIONS * N_ENVS * FRAMES} steps) in {elaps
 # notebook's code, on a busy 2-core machine): PPO's mean return rose from about −270 to about −155 by
 # iteration 70 and stayed there, the detector armed at 80, the ramp started at i* = 105, and the
 # detector alarmed at iteration **114** (a delay of 9 iterations: rejections at 112, 113 and 114),
-# with 150 iterations (230 400 steps) in 85 s. The FAST run of the test suite (K = 1, 30 iterations)
-# takes about 20 s and its alarm may be a false one.
+# with 150 iterations (230 400 steps) in 73–85 s (three runs; 81 s for the whole notebook). The FAST run of the test suite (K = 1, 30 iterations)
+# takes about 15 s and its alarm may be a false one.
 
 # %%
 h = detector.history
