@@ -98,8 +98,9 @@ class NonStationarityDetector(TrainerHookBase):
         num_resamples: bootstrap resamples B.
         activation: iteration ī at which detection starts, or ``"auto"`` to start once the
             mean return has converged (see ``convergence_window``/``convergence_rtol``).
-        regime_lr: the policy's learning rate while the detector is armed (paper: 1e-5);
-            ``None`` leaves it alone. Ignored when ``adaptation`` is given.
+        regime_lr: the policy's learning rate while the detector is armed (paper: 1e-5,
+            with one optimizer step per batch; divide it by the number of steps per batch for
+            PPO-like learners); ``None`` leaves it alone. Ignored when ``adaptation`` is given.
         adapt_lr: learning rate restored on an alarm; default: the policy's learning rate
             at registration (paper: 0.005). Ignored when ``adaptation`` is given.
         rearm_after: iterations of adaptation after an alarm before re-arming (with
