@@ -2,5 +2,6 @@
 from __future__ import annotations
 
 from .optimizer_reset import OptimizerReset, reset_optimizer, set_lr
+from .shrink_perturb import ShrinkAndPerturb
 
-__all__ = ["OptimizerReset", "reset_optimizer", "set_lr"]
+__all__ = ["OptimizerReset", "ShrinkAndPerturb", "reset_optimizer", "set_lr"]
