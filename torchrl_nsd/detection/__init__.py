@@ -10,6 +10,7 @@ categorical: :func:`check_supported_policy`).
 from __future__ import annotations
 
 from .batch_comparison import ChangeTestResult, change_test
+from .change_tests import CHANGE_TESTS, resolve_change_test, returns_test
 from .policy_support import (
     SquashingBijection,
     SupportedPolicy,
@@ -25,6 +26,9 @@ from .renyi import log_d2_categorical, log_d2_gaussian
 from .target_policy import optimal_target_categorical, optimal_target_gaussian
 
 __all__ = [
+    "CHANGE_TESTS",
+    "resolve_change_test",
+    "returns_test",
     "ADWINDetector",
     "CalibrationResult",
     "PageHinkleyDetector",

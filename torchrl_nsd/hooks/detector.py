@@ -51,7 +51,7 @@ from torchrl.trainers import TrainerHookBase
 from .._trajectories import batch_mean_return
 from .._validation import check_bool, check_choice, check_key, check_positive_int, check_probability, check_seed
 from ..adaptation import OptimizerReset
-from ..detection.batch_comparison import change_test
+from ..detection.change_tests import resolve_change_test
 from ..detection.policy_support import check_supported_policy
 from ..detection.schedule import NSDSchedule
 from ..estimators import EpisodeAssembler, PerDecisionISEstimator
@@ -121,6 +121,12 @@ class NonStationarityDetector(TrainerHookBase):
         min_episodes: a test whose batches hold fewer complete episodes is skipped (at least 2).
         first_batch_starts_episodes: whether the first fragments seen, when no step count says
             otherwise, start episodes (:class:`~torchrl_nsd.estimators.EpisodeAssembler`).
+        test: the change test of lines 9–10: ``"nsd_rl"`` (default,
+            :func:`~torchrl_nsd.detection.change_test`, importance sampling through π_μ),
+            ``"returns"`` (the plain bootstrap test of the returns,
+            :func:`~torchrl_nsd.detection.returns_change_test`) or a callable with
+            :func:`~torchrl_nsd.detection.change_test`'s signature
+            (:mod:`torchrl_nsd.detection.change_tests`). It draws from the detector's generator.
 
     Examples:
         A plain loop (no ``Trainer``): collect, :meth:`step`, update.
@@ -168,6 +174,7 @@ class NonStationarityDetector(TrainerHookBase):
         layout: str = "auto",
         min_episodes: int = 2,
         first_batch_starts_episodes: bool = True,
+        test="nsd_rl",
     ) -> None:
         if not hasattr(policy, "get_dist"):
             raise ValueError("policy must be a probabilistic actor exposing get_dist(), e.g. ProbabilisticActor")
@@ -190,6 +197,7 @@ class NonStationarityDetector(TrainerHookBase):
             adaptation = OptimizerReset(regime_lr=regime_lr, adapt_lr=adapt_lr, params=list(policy.parameters()))
         elif not all(callable(getattr(adaptation, m, None)) for m in ("on_arm", "on_alarm")):
             raise ValueError(f"adaptation must have on_arm(i) and on_alarm(i) methods, got {adaptation!r}")
+        self.change_test = resolve_change_test(test)
         self.schedule = NSDSchedule(
             window=window, threshold=threshold, target_arl0=target_arl0, alpha=alpha,
             activation=activation, rearm_after=rearm_after, convergence_window=convergence_window,
@@ -332,7 +340,7 @@ class NonStationarityDetector(TrainerHookBase):
             record["episodes_old"] = n_old
             if min(n, n_old) < self.min_episodes:
                 return self._skip(record, n, n_old)
-            result = change_test(
+            result = self.change_test(
                 self.policy, d_i, self._params(), ref_batch, ref_params, estimator=est,
                 alpha=self.alpha, num_resamples=self.num_resamples, generator=self.generator,
                 action_key=self.action_key,
