@@ -278,10 +278,7 @@ class SeedBatchedRunner:
             records[j] = sched.begin_iteration(float(returns[j]))
             role = records[j]["role"]
             if role == "store":  # line 6: the schedule keeps seed j's batch and parameters
-                sched.store((
-                    {k: batch[k][j : j + 1] for k in ("observation", "action", "log_prob", "reward", "done", "loc", "scale")},
-                    {k: v[j : j + 1].detach().clone() for k, v in params.items()},
-                ))
+                sched.store(self._payload(batch, params, j))
             elif role == "test":
                 testing.append(j)
         results = {}
@@ -293,9 +290,24 @@ class SeedBatchedRunner:
         for j, record in records.items():
             self.schedules[j].end_iteration(record, results.get(j))
 
-    def _change_tests(self, batch: dict, params: dict, testing: list[int]) -> list:
-        """Te (Eq. 10) of each seed in ``testing`` between its batch and its stored D_{i−k}."""
-        refs = [self.schedules[j].reference() for j in testing]
+    @staticmethod
+    def _payload(batch: dict, params: dict, j: int) -> tuple[dict, dict]:
+        """Seed ``j``'s batch and parameters as a test reference (what line 6 stores)."""
+        return (
+            {k: batch[k][j : j + 1] for k in ("observation", "action", "log_prob", "reward", "done", "loc", "scale")},
+            {k: v[j : j + 1].detach().clone() for k, v in params.items()},
+        )
+
+    def _change_tests(self, batch: dict, params: dict, testing: list[int], refs: list | None = None,
+                      generators: list | None = None) -> list:
+        """Te (Eq. 10) of each seed in ``testing`` between its batch and its stored D_{i−k}.
+
+        ``refs`` (one ``(batch, params)`` per testing seed, as :meth:`_detect` stores them) and
+        ``generators`` replace the schedules' references and the seeds' bootstrap streams
+        (an observer's own test, e.g. against a fixed reference batch).
+        """
+        if refs is None:
+            refs = [self.schedules[j].reference() for j in testing]
         old = {k: torch.cat([r[0][k] for r in refs]) for k in refs[0][0]}
         old_params = {k: torch.cat([r[1][k] for r in refs]) for k in refs[0][1]}
         idx = torch.as_tensor(testing)
@@ -308,7 +320,7 @@ class SeedBatchedRunner:
             "gaussian", on_new, on_old, self._as_tensordict(batch, testing),
             self._as_tensordict(old, list(range(len(testing)))), estimator=self.estimator,
             alpha=cfg.alpha, num_resamples=cfg.num_resamples,
-            generator=[self.generators[j] for j in testing],
+            generator=[self.generators[j] for j in testing] if generators is None else generators,
         )
         return [res[q] for q in range(len(testing))]
 
