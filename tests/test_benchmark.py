@@ -132,7 +132,7 @@ def test_scenario_phases_and_successive_changes():
     succ = sc["pendulum-successive"]
     nu = succ.schedule()(torch.tensor([c - 1 for c in succ.changes] + list(succ.changes)))
     assert nu.tolist() == [0.0, 1.0, 0.0, 1.0, 0.0, 1.0]
-    assert succ.arms == ("none", "adam_reset", "oracle_reset")
+    assert succ.arms == ("none", "adam_reset", "oracle_reset", "shrink_perturb")
 
 
 def test_cli_quick_writes_the_csv(tmp_path):
@@ -146,7 +146,7 @@ def test_cli_quick_writes_the_csv(tmp_path):
     assert set(COLUMNS) <= set(reader.fieldnames)
     assert {"scenario", "detector", "adaptation", "runs", "fpr", "fnr", "delay_mean", "delay_sd",
             "false_alarms_per_1000", "regret"} <= set(reader.fieldnames)
-    assert {r["detector"] for r in rows} == {"nsd_rl", "returns_test", "page_hinkley", "adwin"}
+    assert {r["detector"] for r in rows} == {"nsd_rl", "returns_test", "page_hinkley", "adwin", "nsd_fixed_ref"}
     assert all(r["scenario"] == "pendulum-stationary" and r["runs"] == "2" for r in rows)
     assert (out / "results.md").exists() and len(list((out / "runs").glob("*.json"))) == 1
 

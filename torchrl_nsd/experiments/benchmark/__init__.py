@@ -14,7 +14,7 @@ Examples:
     ...     rep = run_benchmark(spec, d, workers=0, progress=False, plots=False)
     ...     again = run_benchmark(spec, d, workers=0, progress=False, plots=False)
     >>> rep.executed, again.executed, sorted({r["detector"] for r in rep.rows})
-    (1, 0, ['adwin', 'nsd_rl', 'page_hinkley', 'returns_test'])
+    (1, 0, ['adwin', 'nsd_fixed_ref', 'nsd_rl', 'page_hinkley', 'returns_test'])
 """
 from __future__ import annotations
 

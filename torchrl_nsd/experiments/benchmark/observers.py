@@ -35,12 +35,13 @@ import math
 import torch
 from tensordict import TensorDict
 
+from ...adaptation import ShrinkAndPerturb
 from ...detection.returns_test import returns_change_test
 from ...detection.schedule import NSDSchedule
 from ...engines.trainer import schedule_kwargs
 
 __all__ = [
-    "NoAdaptation", "OracleReset", "ReturnsTestObserver", "StreamingObserver", "batch_noise_scale",
+    "EnvParameterSchedule", "NoAdaptation", "OracleReset", "ShrinkPerturbArm", "ReturnsTestObserver", "StreamingObserver", "batch_noise_scale",
     "BOOTSTRAP_SEED_OFFSET",
 ]
 
@@ -219,3 +220,54 @@ class OracleReset:
                 adapt.on_alarm(i)
             elif i == self.activation or i in self.rearm:
                 adapt.on_arm(i)
+
+
+class ShrinkPerturbArm:
+    """Arm ``"shrink_perturb"``: on NSD-RL's alarm, :class:`~torchrl_nsd.adaptation.ShrinkAndPerturb`.
+
+    Each seed's schedule calls, instead of the runner's :class:`~torchrl_nsd.adaptation.OptimizerReset`,
+    a :class:`ShrinkAndPerturb` of the seed's Adam and policy (the same regime learning rate and
+    adaptation learning rate, plus ``θ ← shrink · θ + noise · ε`` on the alarm; ε from the
+    strategy's generator, seeded ``seed + SHRINK_PERTURB_SEED_OFFSET``).
+
+    Args:
+        shrink: λ. noise: σ.
+    """
+
+    name = "shrink_perturb"
+
+    def __init__(self, shrink: float = 0.8, noise: float = 0.01):
+        self.shrink, self.noise = shrink, noise
+
+    def bind(self, runner) -> None:
+        NoAdaptation().bind(runner)
+        for j, sched in enumerate(runner.schedules):
+            adapt = ShrinkAndPerturb(runner.optimizers[j], shrink=self.shrink, noise=self.noise,
+                                     params=runner.policies[j].parameters(), regime_lr=runner.cfg.regime_lr,
+                                     seed=runner.seeds[j] + SHRINK_PERTURB_SEED_OFFSET)
+            sched.on_arm, sched.on_alarm = [adapt.on_arm], [adapt.on_alarm]
+            runner.adaptations[j] = adapt
+
+    def on_iteration(self, runner, batch: dict) -> None:
+        pass
+
+
+SHRINK_PERTURB_SEED_OFFSET = 3 << 32
+"""Seed ``s``'s shrink-and-perturb noise generator is seeded with ``s + SHRINK_PERTURB_SEED_OFFSET``."""
+
+
+class EnvParameterSchedule:
+    """A dynamics change (:class:`~torchrl_nsd.envs.parameter_drift.EnvParameterDrift`) driven by the runner's iteration.
+
+    The runner's seeds share one ``dynamics`` (``runner.base``): its attribute is set for
+    iteration 0 when bound, and for iteration ``i + 1`` after iteration ``i``'s batch.
+    """
+
+    def __init__(self, drift):
+        self.drift = drift
+
+    def bind(self, runner) -> None:
+        self.drift.set_clock(runner.base, runner.iteration)
+
+    def on_iteration(self, runner, batch: dict) -> None:
+        self.drift.set_clock(runner.base, runner.iteration + 1)

@@ -31,7 +31,7 @@ def _theory(detector: str, scenario, task, length: int) -> float:
     if length <= 0:
         return math.nan
     cfg = task.config()
-    if detector in ("nsd_rl", "returns_test"):
+    if detector in ("nsd_rl", "returns_test"):  # nsd_fixed_ref: dependent tests, no theory (nan)
         return simulate_cusum_false_alarms(length, window=cfg.window, threshold=cfg.threshold, alpha=cfg.alpha,
                                            rearm_after=cfg.rearm_after, reps=1000)[0]
     cal = task.calibration.get(detector)
@@ -66,6 +66,8 @@ def result_rows(spec: BenchmarkSpec, tasks: list, results: list) -> list[dict]:
             if arm == "oracle_reset":
                 detectors = ("oracle",)
             for det in detectors:
+                if det != "oracle" and any(det not in r["alarms"] for r in records):
+                    continue  # a detector this task did not run
                 alarms = [list(scenario.changes) if det == "oracle" else r["alarms"][det] for r in records]
                 scored = score_alarms(alarms, changes=scenario.changes, activation=scenario.activation,
                                       iterations=iterations, horizon=spec.horizon)

@@ -30,17 +30,22 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ...detection.cusum import arl0
+from ...envs.drift import DriftTransform
+from ...envs.parameter_drift import EnvParameterDrift
 from ...detection.streaming import ADWINDetector, PageHinkleyDetector
 from .. import _executors
 from ..sweep import _progress, _write_atomic, config_fingerprint
-from .observers import NoAdaptation, OracleReset, ReturnsTestObserver, StreamingObserver
+from .observers import (
+    EnvParameterSchedule, NoAdaptation, OracleReset, ReturnsTestObserver, ShrinkPerturbArm, StreamingObserver,
+)
+from .reference import FixedReferenceObserver
 from .scenarios import BenchmarkScenario, benchmark_scenarios
 
 __all__ = ["BENCHMARK_FORMAT_VERSION", "DETECTORS", "BenchmarkSpec", "BenchmarkTask", "calibrate_streaming",
            "execute_task", "run_tasks"]
 
-BENCHMARK_FORMAT_VERSION = 1
-DETECTORS = ("nsd_rl", "returns_test", "page_hinkley", "adwin")
+BENCHMARK_FORMAT_VERSION = 2  # 2: the fixed-reference detector, targets (reward, actuator), shrink_perturb
+DETECTORS = ("nsd_rl", "returns_test", "page_hinkley", "adwin", "nsd_fixed_ref")
 _STREAMING = {"page_hinkley": (PageHinkleyDetector, "min_instances"), "adwin": (ADWINDetector, "grace_period")}
 _MOST_SENSITIVE = {"page_hinkley": 1e-3, "adwin": 0.999}  # when no value reaches a (short) target ARL0
 
@@ -95,7 +100,7 @@ class BenchmarkTask:
         fp = config_fingerprint(self.config(), "batched")
         fp["config"].pop("seed")
         fp.update(benchmark=BENCHMARK_FORMAT_VERSION, terms=self.scenario.terms, changes=self.scenario.changes,
-                  arm=self.arm, seeds=list(self.seeds), calibration=self.calibration)
+                  arm=self.arm, seeds=list(self.seeds), calibration=self.calibration, target=self.scenario.target)
         text = json.dumps(fp, sort_keys=True, separators=(",", ":"), default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:20]
 
@@ -114,7 +119,7 @@ class BenchmarkSpec:
 
     >>> spec = BenchmarkSpec(scenarios=["pendulum-paper"], seeds=3, quick=True)
     >>> [(t.scenario.name, t.arm, t.seeds) for t in spec.tasks(calibrations={})]
-    [('pendulum-paper', 'none', [0, 1, 2]), ('pendulum-paper', 'adam_reset', [0, 1, 2]), ('pendulum-paper', 'oracle_reset', [0, 1, 2])]
+    [('pendulum-paper', 'none', [0, 1, 2]), ('pendulum-paper', 'adam_reset', [0, 1, 2]), ('pendulum-paper', 'oracle_reset', [0, 1, 2]), ('pendulum-paper', 'shrink_perturb', [0, 1, 2])]
     """
 
     scenarios: Sequence[str] | None = None
@@ -150,9 +155,14 @@ class BenchmarkSpec:
 
 
 def _observers(task: BenchmarkTask) -> list:
-    arm = {"none": [NoAdaptation()], "oracle_reset": [OracleReset(task.scenario.changes)], "adam_reset": []}[task.arm]
+    scenario = task.scenario
+    arm = {"none": [NoAdaptation()], "oracle_reset": [OracleReset(scenario.changes)], "adam_reset": [],
+           "shrink_perturb": [ShrinkPerturbArm()]}[task.arm]
+    env = [EnvParameterSchedule(EnvParameterDrift(scenario.target, scenario.schedule()))] if scenario.target not in (
+        "observation", "reward") else []
     streaming = [StreamingObserver(_STREAMING[name][0], cal["params"], name=name) for name, cal in task.calibration.items()]
-    return arm + [ReturnsTestObserver()] + streaming
+    fixed = [FixedReferenceObserver()] if task.arm == "none" else []
+    return env + arm + [ReturnsTestObserver()] + streaming + fixed
 
 
 def _tests(history: list[dict]) -> list[list]:
@@ -169,7 +179,9 @@ def execute_task(task: BenchmarkTask) -> dict:
     start = time.perf_counter()
     observers = _observers(task)
     runner = SeedBatchedRunner(task.config(), task.seeds, observers=observers)
-    if not (len(task.scenario.terms) == 1 and task.scenario.terms[0][0] == "ramp"):
+    if task.scenario.target == "reward":  # the config's observation drift is zero: a reward drift instead
+        runner.drift = [DriftTransform(task.scenario.schedule(), in_keys=["reward"])]
+    elif task.scenario.target == "observation" and not task.scenario.config_ramp:
         (drift,) = runner.drift
         drift.schedule = task.scenario.schedule()
     results = runner.run()
@@ -179,6 +191,7 @@ def execute_task(task: BenchmarkTask) -> dict:
     for j, (seed, res) in enumerate(zip(task.seeds, results)):
         alarms = {"nsd_rl": list(res.detections), "returns_test": plain.alarms()[j]}
         alarms.update({name: a[j] for name, a in streams.items()})
+        alarms.update({o.name: o.alarms()[j] for o in observers if isinstance(o, FixedReferenceObserver)})
         records.append({
             "seed": seed, "returns": res.returns, "alarms": alarms,
             "tests": {"nsd_rl": _tests(runner.schedules[j].history), "returns_test": _tests(plain.schedules[j].history)},

@@ -10,7 +10,10 @@ Car, Eq. 28), built from :mod:`torchrl_nsd.envs.schedules`:
   onset opens a store half-window (0), falls in its middle (5), opens a test half (10) or
   falls in its middle (15);
 * ``pendulum-successive``: three steps, up by 1 at 300, back to 0 at 380, up again at 460;
-* ``pendulum-stationary``: no drift, K = 2, α = 0.2 (ARL0 = 30 tests: false alarms observable).
+* ``pendulum-stationary``: no drift, K = 2, α = 0.2 (ARL0 = 30 tests: false alarms observable);
+* ``pendulum-reward-step``: a reward change, −0.1 per step from i* = 300 (the dynamics and what the
+  policy observes are unchanged: only the returns move, by −20);
+* ``pendulum-actuator-fault``: a dynamics change, the maximal torque halved (2 → 1) at i* = 300.
 
 Examples:
     >>> s = benchmark_scenarios()["pendulum-step-phase5"]
@@ -18,8 +21,8 @@ Examples:
     ((255,), 250, 355, ('none',))
     >>> s.schedule()(torch.tensor([254, 255]))
     tensor([0., 1.])
-    >>> [c.changes for c in benchmark_scenarios(quick=True).values()][-2:]
-    [(80, 140, 200), ()]
+    >>> [c.changes for c in benchmark_scenarios(quick=True).values()][-4:]
+    [(80, 140, 200), (), (80,), (80,)]
 """
 from __future__ import annotations
 
@@ -31,11 +34,21 @@ import torch
 from ...engines.trainer import NSDConfig
 from ...envs.schedules import ClampedRamp, Constant, Schedule, Step, SumSchedule
 
-__all__ = ["ARMS", "BenchmarkScenario", "benchmark_scenarios"]
+__all__ = ["ARMS", "EXTRA_ARMS", "TARGETS", "BenchmarkScenario", "benchmark_scenarios"]
 
 ARMS = ("none", "adam_reset", "oracle_reset")
 """Adaptation arms: observe only (regime lr, no reset); the paper's Adam reset on NSD-RL's alarm;
 the same reset at the true onset."""
+
+EXTRA_ARMS = ("shrink_perturb",)
+"""Further arms: :class:`~torchrl_nsd.adaptation.ShrinkAndPerturb` (λ = 0.8, σ = 0.01, then the
+Adam reset) on NSD-RL's alarm."""
+
+TARGETS = ("observation", "reward", "max_torque")
+"""What a scenario's drift changes: the observed velocity (sensor drift, Eq. 28), the reward
+(``DriftTransform(in_keys=["reward"])``: an additive offset per step) or Pendulum's maximal torque
+(an actuator fault, :class:`~torchrl_nsd.envs.parameter_drift.EnvParameterDrift`: the offset is
+added to 2.0)."""
 
 
 @dataclass(frozen=True)
@@ -54,6 +67,7 @@ class BenchmarkScenario:
         arms: the adaptation arms run (:data:`ARMS`).
         threshold: K. alpha: α of each test.
         config: further :class:`NSDConfig` fields (``num_envs``, ``horizon``, ...).
+        target: what the drift changes (:data:`TARGETS`).
     """
 
     name: str
@@ -67,6 +81,7 @@ class BenchmarkScenario:
     threshold: int = 3
     alpha: float = 0.05
     config: dict = field(default_factory=dict)
+    target: str = "observation"
 
     def schedule(self) -> Schedule:
         """The drift ν(i) of the scenario."""
@@ -86,7 +101,7 @@ class BenchmarkScenario:
         A single ramp is the config's own drift (the reproduction's runs exactly); any other
         drift replaces the config's schedule in the runner (the config then says ``drift_slope=0``).
         """
-        ramp = len(self.terms) == 1 and self.terms[0][0] == "ramp"
+        ramp = self.config_ramp
         kw = dict(
             env=self.env, iterations=self.iterations, activation=self.activation, window=10,
             threshold=self.threshold, alpha=self.alpha, num_resamples=num_resamples, detector=True,
@@ -97,6 +112,11 @@ class BenchmarkScenario:
         kw.update(self.config)
         kw.update(overrides)
         return NSDConfig(**kw)
+
+    @property
+    def config_ramp(self) -> bool:
+        """Whether the drift is the config's own (one ramp of the observed velocity)."""
+        return self.target == "observation" and len(self.terms) == 1 and self.terms[0][0] == "ramp"
 
     def replaced(self, **changes) -> BenchmarkScenario:
         return dataclasses.replace(self, **changes)
@@ -123,7 +143,7 @@ def benchmark_scenarios(quick: bool = False) -> dict[str, BenchmarkScenario]:
     steps = [(onset + j * gap, m) for j, m in enumerate((1.0, -1.0, 1.0))]
     out = [
         BenchmarkScenario("pendulum-paper", "Pendulum, Section 6 ramp e = 0.2, c = 20", "pendulum",
-                          onset + after, act, (("ramp", onset, 0.2, 20),), (onset,), ARMS, config=pend),
+                          onset + after, act, (("ramp", onset, 0.2, 20),), (onset,), ARMS + EXTRA_ARMS, config=pend),
         BenchmarkScenario("mountain_car-paper", "Mountain Car, Section 6 ramp e = 0.09, c = 15", "mountain_car",
                           car_onset + after, car_act, (("ramp", car_onset, 0.09, 15),), (car_onset,), ARMS, config=car),
         BenchmarkScenario("pendulum-slow-ramp", "Pendulum, slow ramp e = 0.02, c = 100", "pendulum",
@@ -136,9 +156,15 @@ def benchmark_scenarios(quick: bool = False) -> dict[str, BenchmarkScenario]:
     out.append(BenchmarkScenario(
         "pendulum-successive", f"Pendulum, steps +1, -1, +1 rad/s at {', '.join(str(c) for c, _ in steps)}",
         "pendulum", steps[-1][0] + after, act, tuple(("step", c, m) for c, m in steps),
-        tuple(c for c, _ in steps), ARMS, config=pend))
+        tuple(c for c, _ in steps), ARMS + EXTRA_ARMS, config=pend))
     out.append(BenchmarkScenario(
         "pendulum-stationary", "Pendulum, no drift, K = 2, alpha = 0.2", "pendulum", stat_iter, stat_act,
         (), (), threshold=2, alpha=0.2, config=pend))
+    out.append(BenchmarkScenario(
+        "pendulum-reward-step", "Pendulum, reward offset of -0.1 per step from i* (-20 per episode)", "pendulum",
+        onset + after, act, (("step", onset, -0.1),), (onset,), config=pend, target="reward"))
+    out.append(BenchmarkScenario(
+        "pendulum-actuator-fault", "Pendulum, actuator fault: max torque 2 -> 1 at i*", "pendulum",
+        onset + after, act, (("step", onset, -1.0),), (onset,), ARMS + EXTRA_ARMS, config=pend, target="max_torque"))
     return {s.name: s for s in out}
 

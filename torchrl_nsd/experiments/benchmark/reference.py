@@ -1,0 +1,107 @@
+"""NSD-RL against a fixed reference batch: the blind spot of the step at ī + 0.
+
+NSD-RL compares ``D_i`` with ``D_{i−k}``: a step that happens before its first stored batch
+(the onset at ī + 0) makes every compared pair post-change, and it is never seen
+(``docs/benchmark``: missed in every run). :class:`FixedReferenceObserver` keeps **one**
+reference batch and its parameters θ_ref per arming and tests each test-iteration batch ``D_i``
+against it with NSD-RL's own test (π_μ between θ_i and θ_ref, PDIS, bootstrap:
+:meth:`~torchrl_nsd.engines.SeedBatchedRunner._change_tests`), under NSD-RL's schedule (same k,
+K, α, ī, re-arming, windowed CUSUM over the test iterations).
+
+Which batch is the reference: at the first arming, the batch of ī − 1 (the last one collected
+*before* ī, so a change at ī + 0 is post-reference); after an alarm, the first store batch after
+re-arming (the schedule's ī + 50 + 0: a change in the 0–k iterations before it is invisible
+again). With ī = 0 the batch of ī.
+
+What it can see: any change after its reference, at the next test half-window, as long as the
+reference stays comparable (π_μ's importance weights over the whole distance θ_ref → θ_i; at the
+regime learning rate 1e-5 they stay near 1). What it cannot: a change before the reference; and
+its tests are **not independent** (every test of an arming reuses the same reference batch: one
+unlucky reference makes a run of rejections), so the ARL0 of Eq. 27 does not hold: the benchmark
+measures its false alarms on the stationary scenario instead.
+
+Examples:
+    >>> from torchrl_nsd import NSDConfig
+    >>> from torchrl_nsd.engines import SeedBatchedRunner
+    >>> cfg = NSDConfig(iterations=8, num_envs=8, horizon=10, drift_onset=4, activation=2,
+    ...                 window=2, threshold=1, num_resamples=50, progress_bar=False)
+    >>> fixed = FixedReferenceObserver()
+    >>> _ = SeedBatchedRunner(cfg, seeds=[0, 1], observers=[fixed]).run()
+    >>> fixed.reference_iterations
+    [[1], [1]]
+"""
+from __future__ import annotations
+
+import torch
+
+from ...detection.schedule import NSDSchedule
+from ...engines.trainer import schedule_kwargs
+
+__all__ = ["FIXED_REFERENCE_SEED_OFFSET", "FixedReferenceObserver"]
+
+FIXED_REFERENCE_SEED_OFFSET = 2 << 32
+"""Seed ``s``'s bootstrap generator of the fixed-reference test is seeded with ``s + FIXED_REFERENCE_SEED_OFFSET``."""
+
+
+class FixedReferenceObserver:
+    """NSD-RL's test of each test-iteration batch against one fixed reference per arming.
+
+    Args:
+        name: the detector's name in the results.
+
+    Attributes:
+        schedules: one :class:`~torchrl_nsd.detection.NSDSchedule` per seed (roles, CUSUM,
+            alarms; no callbacks: it never adapts).
+        reference_iterations: per seed, the iterations whose batch became the reference.
+    """
+
+    def __init__(self, *, name: str = "nsd_fixed_ref"):
+        self.name = name
+        self.schedules: list[NSDSchedule] = []
+
+    def bind(self, runner) -> None:
+        cfg = runner.cfg
+        if not isinstance(cfg.activation, int):
+            raise ValueError("FixedReferenceObserver needs a fixed activation iteration, not 'auto'")
+        if not cfg.detector:
+            raise ValueError("FixedReferenceObserver needs NSDConfig(detector=True)")
+        n = runner.num_seeds
+        self.activation = cfg.activation
+        self.schedules = [NSDSchedule(**schedule_kwargs(cfg)) for _ in range(n)]
+        self.generators = [torch.Generator().manual_seed(s + FIXED_REFERENCE_SEED_OFFSET) for s in runner.seeds[:n]]
+        self.refs: list = [None] * n
+        self._alarms_seen = [0] * n
+        self.reference_iterations: list[list[int]] = [[] for _ in range(n)]
+
+    def _take(self, runner, batch: dict, j: int) -> None:
+        self.refs[j] = runner._payload(batch, batch["params"], j)
+        self.reference_iterations[j].append(runner.iteration)
+
+    def on_iteration(self, runner, batch: dict) -> None:
+        i = runner.iteration
+        records, testing = [], []
+        for j, sched in enumerate(self.schedules):
+            if i == self.activation - 1:  # the last batch before arming: the first reference
+                self._take(runner, batch, j)
+            rec = sched.begin_iteration(float(batch["returns"][j]))
+            if len(sched.detections) != self._alarms_seen[j]:  # alarmed since: a new reference at re-arming
+                self._alarms_seen[j], self.refs[j] = len(sched.detections), None
+            if rec["role"] == "store" and self.refs[j] is None:
+                self._take(runner, batch, j)
+            elif rec["role"] == "test" and self.refs[j] is not None:
+                testing.append(j)
+            records.append(rec)
+        results = {}
+        if testing:
+            res = runner._change_tests(batch, batch["params"], testing, refs=[self.refs[j] for j in testing],
+                                       generators=[self.generators[j] for j in testing])
+            results = dict(zip(testing, res))
+        for j, (sched, rec) in enumerate(zip(self.schedules, records)):
+            if rec["role"] == "test" and j not in results:
+                sched.end_iteration(rec, skipped="no reference")
+            else:
+                sched.end_iteration(rec, results.get(j))
+
+    def alarms(self) -> list[list[int]]:
+        """Per seed, the alarm iterations."""
+        return [list(s.detections) for s in self.schedules]
