@@ -9,7 +9,7 @@ from ...detection.cusum import arl0
 from .metrics import regret, score_alarms, simulate_cusum_false_alarms, simulate_stream_false_alarms
 from .run import _STREAMING, DETECTORS, BenchmarkSpec
 
-__all__ = ["COLUMNS", "result_rows", "write_csv", "write_markdown", "plot_delays"]
+__all__ = ["COLUMNS", "merge_rows", "read_csv", "result_rows", "write_csv", "write_markdown", "plot_delays"]
 
 COLUMNS = ("scenario", "detector", "adaptation", "change", "onset", "runs", "fpr", "fnr", "delay_mean", "delay_sd",
            "false_alarms_per_1000", "false_alarms_per_1000_theory", "regret", "test_agreement")
@@ -100,6 +100,42 @@ def write_csv(rows: list[dict], path: str | Path) -> Path:
         for row in rows:
             writer.writerow({c: _fmt(row.get(c)) for c in COLUMNS})
     return path
+
+
+def read_csv(path: str | Path) -> list[dict]:
+    """The rows of a ``results.csv`` (values as the strings written)."""
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def merge_rows(base: list[dict], new: list[dict]) -> tuple[list[dict], list[tuple]]:
+    """``base``'s rows, then ``new``'s rows that ``base`` lacks, each after its scenario's last row.
+
+    A row is keyed by ``(scenario, detector, adaptation, change)``; where both have a row, ``base``'s
+    is kept and, if any value differs, the key is listed in the second item (a cross-check of two
+    runs: the same seeds must give the same numbers).
+
+    >>> a = [{"scenario": "s", "detector": "d", "adaptation": "none", "change": "1", "fnr": "0"}]
+    >>> b = [dict(a[0]), {"scenario": "s", "detector": "e", "adaptation": "none", "change": "1", "fnr": "1"}]
+    >>> rows, differ = merge_rows(a, b)
+    >>> [r["detector"] for r in rows], differ
+    (['d', 'e'], [])
+    """
+    def key(r):
+        return tuple(str(r[c]) for c in ("scenario", "detector", "adaptation", "change"))
+
+    rows, index = [dict(r) for r in base], {key(r): r for r in base}
+    differ = []
+    for r in new:
+        old = index.get(key(r))
+        if old is not None:
+            if any(_fmt(old.get(c)) != _fmt(r.get(c)) for c in COLUMNS if c in old and c in r):
+                differ.append(key(r))
+            continue
+        last = max((q for q, x in enumerate(rows) if x["scenario"] == r["scenario"]), default=len(rows) - 1)
+        rows.insert(last + 1, dict(r))
+        index[key(r)] = r
+    return rows, differ
 
 
 def markdown_table(rows: list[dict]) -> str:
