@@ -84,3 +84,14 @@ def test_new_scenarios_run_as_tasks(name, arm):
     out = execute_task(task)
     alarms = out["records"][0]["alarms"]
     assert set(alarms) == ({"nsd_rl", "returns_test", "nsd_fixed_ref"} if arm == "none" else {"nsd_rl", "returns_test"})
+
+
+def test_fixed_reference_lag_zero_takes_the_batch_of_activation_and_misses_a_step_there():
+    lag0, lag1 = FixedReferenceObserver(name="a", lag=0), FixedReferenceObserver(name="b", lag=1)
+    runner = SeedBatchedRunner(_cfg(), seeds=[0, 1], observers=[NoAdaptation(), lag0, lag1])
+    runner.drift = [DriftTransform(Step(onset=4, magnitude=-5.0), in_keys=["reward"])]
+    runner.run()
+    assert lag0.reference_iterations == [[4], [4]] and lag1.reference_iterations == [[3], [3]]
+    assert all(6 not in a and 7 not in a for a in lag0.alarms()) and lag1.alarms() == [[6], [6]]
+    with pytest.raises(ValueError):
+        FixedReferenceObserver(lag=-1)

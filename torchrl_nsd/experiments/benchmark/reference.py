@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import torch
 
+from ..._validation import check_positive_int
 from ...detection.schedule import NSDSchedule
 from ...engines.trainer import schedule_kwargs
 
@@ -48,6 +49,9 @@ class FixedReferenceObserver:
 
     Args:
         name: the detector's name in the results.
+        lag: the first reference is the batch of ī − ``lag`` (default 1: the last batch before
+            arming); ``0``: the batch of ī (collected by the policy the regime learning rate then
+            barely moves: no importance-weight collapse, but blind to a change at ī + 0).
 
     Attributes:
         schedules: one :class:`~torchrl_nsd.detection.NSDSchedule` per seed (roles, CUSUM,
@@ -55,8 +59,9 @@ class FixedReferenceObserver:
         reference_iterations: per seed, the iterations whose batch became the reference.
     """
 
-    def __init__(self, *, name: str = "nsd_fixed_ref"):
+    def __init__(self, *, name: str = "nsd_fixed_ref", lag: int = 1):
         self.name = name
+        self.lag = check_positive_int("lag", lag, minimum=0)
         self.schedules: list[NSDSchedule] = []
 
     def bind(self, runner) -> None:
@@ -81,7 +86,7 @@ class FixedReferenceObserver:
         i = runner.iteration
         records, testing = [], []
         for j, sched in enumerate(self.schedules):
-            if i == self.activation - 1:  # the last batch before arming: the first reference
+            if self.lag and i == self.activation - self.lag:  # a batch before arming: the first reference
                 self._take(runner, batch, j)
             rec = sched.begin_iteration(float(batch["returns"][j]))
             if len(sched.detections) != self._alarms_seen[j]:  # alarmed since: a new reference at re-arming
