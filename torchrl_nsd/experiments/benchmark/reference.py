@@ -21,14 +21,16 @@ unlucky reference makes a run of rejections), so the ARL0 of Eq. 27 does not hol
 measures its false alarms on the stationary scenario instead.
 
 Examples:
-    >>> from torchrl_nsd import NSDConfig
+    The first reference of a run armed at ī = 2 is the batch of iteration 1 (``lag=0``: of 2).
+
     >>> from torchrl_nsd.engines import SeedBatchedRunner
-    >>> cfg = NSDConfig(iterations=8, num_envs=8, horizon=10, drift_onset=4, activation=2,
-    ...                 window=2, threshold=1, num_resamples=50, progress_bar=False)
-    >>> fixed = FixedReferenceObserver()
-    >>> _ = SeedBatchedRunner(cfg, seeds=[0, 1], observers=[fixed]).run()
-    >>> fixed.reference_iterations
-    [[1], [1]]
+    >>> from torchrl_nsd import NSDConfig
+    >>> fixed, at = FixedReferenceObserver(), FixedReferenceObserver(lag=0)
+    >>> runner = SeedBatchedRunner(NSDConfig(iterations=8, num_envs=8, horizon=10, activation=2, window=2,
+    ...                                      num_resamples=50, progress_bar=False), seeds=[0, 1], observers=[fixed, at])
+    >>> _ = runner.run()
+    >>> fixed.reference_iterations, at.reference_iterations
+    ([[1], [1]], [[2], [2]])
 """
 from __future__ import annotations
 
