@@ -8,7 +8,7 @@ Public names live here; import them from ``torchrl_nsd``:
 """
 from __future__ import annotations
 
-from .adaptation import OptimizerReset, reset_optimizer
+from .adaptation import OptimizerReset, ShrinkAndPerturb, reset_optimizer
 from .detection import (
     NSDSchedule,
     check_supported_policy,
@@ -30,6 +30,7 @@ from .envs import (
     Constant,
     DriftClockHook,
     DriftTransform,
+    EnvParameterDrift,
     VectorMountainCarEnv,
     VectorPendulumEnv,
     RandomWalk,
@@ -52,6 +53,7 @@ __all__ = [
     "Constant",
     "DriftClockHook",
     "DriftTransform",
+    "EnvParameterDrift",
     "GPOMDPLoss",
     "IterationRecorder",
     "VectorMountainCarEnv",
@@ -63,6 +65,7 @@ __all__ = [
     "RNGStateHook",
     "RandomWalk",
     "SeedBatchedRunner",
+    "ShrinkAndPerturb",
     "Schedule",
     "Sinusoid",
     "Step",

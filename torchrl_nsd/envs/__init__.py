@@ -4,6 +4,7 @@ from __future__ import annotations
 from torchrl_nsd.envs.drift import CLOCKS, DriftClockHook, DriftTransform
 from torchrl_nsd.envs.mountain_car import VectorMountainCarEnv
 from torchrl_nsd.envs.pendulum import VectorPendulumEnv
+from torchrl_nsd.envs.parameter_drift import EnvParameterDrift
 from torchrl_nsd.envs.tasks import TASKS, Task
 from torchrl_nsd.envs.schedules import (
     ClampedRamp,
@@ -21,6 +22,7 @@ __all__ = [
     "Constant",
     "DriftClockHook",
     "DriftTransform",
+    "EnvParameterDrift",
     "VectorMountainCarEnv",
     "VectorPendulumEnv",
     "RandomWalk",
