@@ -33,6 +33,7 @@ from ..envs.schedules import _check_finite_real
 from ..objectives import GPOMDPLoss
 from ..hooks.detector import NonStationarityDetector
 from ..hooks.recorder import IterationRecorder
+from ..hooks.progress import IterationProgressBar
 from ..hooks.rng import RNGStateHook
 
 __all__ = [
@@ -71,7 +72,7 @@ class NSDConfig:
         gamma: discount factor of G(PO)MDP.
         hidden: hidden layer sizes.
         init_scale: initial standard deviation of the Gaussian policy.
-        progress_bar: show the Trainer's tqdm bar.
+        progress_bar: show a tqdm bar over learning iterations (mean return, m_i).
         num_threads: ``torch.set_num_threads`` applied by :func:`make_nsd_trainer` (``None``: leave
             it). The tensors of one step are tiny ([100, 32]); with 2 intra-op threads on a
             busy 2-core machine a single ``tanh`` was measured at 568 µs against 5 µs with one
@@ -353,7 +354,7 @@ def make_nsd_trainer(
         loss_module=loss,
         optimizer=optimizer,
         optimization_stepper=DefaultOptimizationStepper(),
-        progress_bar=cfg.progress_bar,
+        progress_bar=False,  # TorchRL's bar counts frames: ours counts iterations
         # the Trainer forwards a key to the logger when more than log_interval frames passed
         # since its last entry: one batch minus one frame logs every iteration
         log_interval=cfg.frames_per_batch - 1,
@@ -370,6 +371,9 @@ def make_nsd_trainer(
         ),
     )
     registered = attach_nsd(trainer, policy, env, cfg)
+    if cfg.progress_bar:
+        registered["progress_bar"] = IterationProgressBar(cfg.iterations, registered["recorder"])
+        registered["progress_bar"].register(trainer)
     for hook in hooks:
         hook.register(trainer)
     registered["policy"] = policy

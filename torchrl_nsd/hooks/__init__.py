@@ -2,7 +2,8 @@
 from __future__ import annotations
 
 from .detector import NonStationarityDetector
+from .progress import IterationProgressBar
 from .recorder import IterationRecorder
 from .rng import RNGStateHook
 
-__all__ = ["IterationRecorder", "NonStationarityDetector", "RNGStateHook"]
+__all__ = ["IterationProgressBar", "IterationRecorder", "NonStationarityDetector", "RNGStateHook"]
