@@ -13,7 +13,10 @@ Car, Eq. 28), built from :mod:`torchrl_nsd.envs.schedules`:
 * ``pendulum-stationary``: no drift, K = 2, α = 0.2 (ARL0 = 30 tests: false alarms observable);
 * ``pendulum-reward-step``: a reward change, −0.1 per step from i* = 300 (the dynamics and what the
   policy observes are unchanged: only the returns move, by −20);
-* ``pendulum-actuator-fault``: a dynamics change, the maximal torque halved (2 → 1) at i* = 300.
+* ``pendulum-actuator-fault``: a dynamics change, the maximal torque halved (2 → 1) at i* = 300;
+* ``pendulum-learning-fast``: the paper's ramp while the policy still learns fast: armed at ī = 20
+  with no regime learning rate (Adam at 0.005 throughout), i* = 100: consecutive policies differ,
+  the regime where NSD-RL's importance sampling is meant to matter.
 
 Examples:
     >>> s = benchmark_scenarios()["pendulum-step-phase5"]
@@ -22,7 +25,7 @@ Examples:
     >>> s.schedule()(torch.tensor([254, 255]))
     tensor([0., 1.])
     >>> [c.changes for c in benchmark_scenarios(quick=True).values()][-4:]
-    [(80, 140, 200), (), (80,), (80,)]
+    [(), (80,), (80,), (50,)]
 """
 from __future__ import annotations
 
@@ -135,10 +138,12 @@ def benchmark_scenarios(quick: bool = False) -> dict[str, BenchmarkScenario]:
         pend, act, onset, gap = {"num_envs": 50, "horizon": 100}, 60, 80, 60
         car, car_act, car_onset = {"num_envs": 50, "horizon": 200}, 30, 50
         after, stat_act, stat_iter = 40, 20, 120
+        fast_act, fast_onset = 10, 50
     else:
         pend, act, onset, gap = {"num_envs": 100, "horizon": 200}, 250, 300, 80
         car, car_act, car_onset = {"num_envs": 100, "horizon": 500}, 50, 100
         after, stat_act, stat_iter = 100, 100, 500
+        fast_act, fast_onset = 20, 100
     k = 10
     steps = [(onset + j * gap, m) for j, m in enumerate((1.0, -1.0, 1.0))]
     out = [
@@ -166,5 +171,9 @@ def benchmark_scenarios(quick: bool = False) -> dict[str, BenchmarkScenario]:
     out.append(BenchmarkScenario(
         "pendulum-actuator-fault", "Pendulum, actuator fault: max torque 2 -> 1 at i*", "pendulum",
         onset + after, act, (("step", onset, -1.0),), (onset,), ARMS + EXTRA_ARMS, config=pend, target="max_torque"))
+    out.append(BenchmarkScenario(
+        "pendulum-learning-fast", "Pendulum, Section 6 ramp while learning fast (no regime lr, armed at 20)",
+        "pendulum", fast_onset + after, fast_act, (("ramp", fast_onset, 0.2, 20),), (fast_onset,),
+        config={**pend, "regime_lr": 0.005}))
     return {s.name: s for s in out}
 
