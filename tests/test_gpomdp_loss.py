@@ -625,3 +625,21 @@ class TestSurrogate:
         out.sum().backward()
         assert torch.equal(out, torch.tensor([-0.0]))
         assert torch.equal(log_prob.grad, torch.tensor([[-2.0, 0.0]]))
+
+
+def test_rows_that_start_mid_episode_are_refused():
+    # a collector whose episodes span batches (no reset_at_each_iter) yields rows that start
+    # mid-episode: G(PO)MDP's γ^t from the row start would be silently wrong
+    from torchrl.collectors import Collector
+    from torchrl.envs import StepCounter, TransformedEnv
+
+    from torchrl_nsd import VectorPendulumEnv, make_policy
+
+    env = TransformedEnv(VectorPendulumEnv(num_envs=4, max_steps=20, seed=0), StepCounter())
+    policy = make_policy(env)
+    loss = GPOMDPLoss(policy)
+    spanning = Collector(env, policy, frames_per_batch=4 * 8, total_frames=4 * 16, auto_register_policy_transforms=False)
+    first, second = list(spanning)
+    loss(first)  # rows start at step 0: fine
+    with pytest.raises(ValueError, match="start mid-episode"):
+        loss(second)

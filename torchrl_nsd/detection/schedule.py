@@ -247,9 +247,9 @@ class NSDSchedule:
                     record[key] = float(getattr(result, key))
             if degenerate:
                 logger.warning(
-                    "NSD-RL iteration %d: degenerate change test (effective sample size %.3g < %g): "
-                    "the compared policies are too far apart for importance sampling; the test is "
-                    "left out of the CUSUM", i, ess, MIN_EFFECTIVE_SAMPLE_SIZE,
+                    "NSD-RL iteration %d: degenerate change test (effective sample size %.4g < %g): "
+                    "too few episodes, or policies too far apart for importance sampling; the test "
+                    "is left out of the CUSUM", i, ess, MIN_EFFECTIVE_SAMPLE_SIZE,
                 )
             else:
                 alarm = self.cusum.update(i, result.reject)  # Eq. 25–26

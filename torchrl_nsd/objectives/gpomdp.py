@@ -247,6 +247,9 @@ class GPOMDPLoss(LossModule):
                 end the Monte Carlo return. Defaults to ``("next", "terminated")``.
             mask (NestedKey): optional validity mask (``False`` = padding).
                 Defaults to ``("collector", "mask")``.
+            step_count (NestedKey): optional per-step counter (torchrl's ``StepCounter``);
+                when present, a row whose first step is not an episode start is refused.
+                Defaults to ``"step_count"``.
         """
 
         action: NestedKey = "action"
@@ -254,6 +257,7 @@ class GPOMDPLoss(LossModule):
         done: NestedKey = ("next", "done")
         terminated: NestedKey = ("next", "terminated")
         mask: NestedKey = ("collector", "mask")
+        step_count: NestedKey = "step_count"
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -365,6 +369,13 @@ class GPOMDPLoss(LossModule):
                 "GPOMDPLoss expects a batch of shape [N, T] (trajectories x time, each row "
                 f"starting at t=0), got batch_size={list(tensordict.batch_size)}; reshape "
                 "a flat collector batch to [n_envs, T]"
+            )
+        first = tensordict.get(self.tensor_keys.step_count, None)
+        if first is not None and bool((first[:, 0] != 0).any()):
+            raise ValueError(
+                "GPOMDPLoss needs every row to start an episode (Eq. 2 discounts by γ^t from the start), "
+                f"but {int((first[:, 0] != 0).sum())} rows start mid-episode (step_count > 0): collect with "
+                "Collector(..., reset_at_each_iter=True, frames_per_batch=n_envs * horizon)"
             )
         mask = valid_step_mask(tensordict, self.tensor_keys.done, self.tensor_keys.mask)
         if mask.shape != tensordict.batch_size:
