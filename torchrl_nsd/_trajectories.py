@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["batch_mean_return", "first_episode_mask", "mean_return", "valid_step_mask"]
+__all__ = ["batch_mean_return", "first_episode_mask", "mean_return", "trajectory_returns", "valid_step_mask"]
 
 
 def _squeeze_trailing(x: torch.Tensor, batch_ndim: int) -> torch.Tensor:
@@ -69,6 +69,18 @@ def valid_step_mask(
     return mask
 
 
+def trajectory_returns(reward: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Undiscounted return ``Σ_t r_{j,t}`` of each ``[..., N, T]`` trajectory over its valid steps.
+
+    Steps where ``mask`` is False (padding, later episodes) count as zero, whatever they hold.
+
+    Examples:
+        >>> trajectory_returns(torch.tensor([[1.0, 2.0], [3.0, float("nan")]]), torch.tensor([[True, True], [True, False]]))
+        tensor([3., 3.])
+    """
+    return torch.where(mask, reward, torch.zeros((), dtype=reward.dtype, device=reward.device)).sum(-1)
+
+
 def mean_return(reward: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Mean undiscounted return of ``[..., N, T]`` trajectories: ``(1/N) Σ_j Σ_t r_{j,t}`` over valid steps.
 
@@ -78,7 +90,7 @@ def mean_return(reward: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         >>> mean_return(torch.tensor([[1.0, 2.0], [3.0, float("nan")]]), torch.tensor([[True, True], [True, False]]))
         tensor(3.)
     """
-    return torch.where(mask, reward, torch.zeros((), dtype=reward.dtype, device=reward.device)).sum(-1).mean(-1)
+    return trajectory_returns(reward, mask).mean(-1)
 
 
 def batch_mean_return(

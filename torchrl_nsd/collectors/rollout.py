@@ -115,6 +115,8 @@ def rollout_steps(
         (time t+1: ``observation``, ``state``, ``reward``, ``terminated`` and, with a step
         count, ``step_count``, ``truncated`` and ``done``).
     """
+    for transform, _ in drift.values:  # a stale "iteration" clock warns (DriftTransform.note_steps)
+        transform.note_steps(steps)
     for t in range(steps):
         values = dict(carrier)
         act(t, values)
@@ -125,8 +127,6 @@ def rollout_steps(
             new_step = carrier["step_count"] + 1
             truncated = base.truncation(new_step)
             out.update(step_count=new_step, truncated=truncated, done=terminated | truncated)
-        for transform, _ in drift.values:
-            transform.note_steps(1)
         yield values, out
         carrier.update([(k, out[k]) for k in carrier if k in out])
         if reset is not None and bool(out["done"].any()):

@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-from .._trajectories import valid_step_mask
+from .._trajectories import trajectory_returns, valid_step_mask
 from .._validation import check_choice, check_key, check_positive_int, check_probability
 from .batch_comparison import BatchedChangeTestResult, ChangeTestResult
 from .bootstrap import bootstrap_mean_test, welch_statistic
@@ -62,10 +62,10 @@ def episode_returns(
             raise ValueError(f"reward must have shape {list(td.batch_size)} (or a trailing 1), got {list(reward.shape)}")
         reward = reward.squeeze(-1)
     valid = valid_step_mask(td, done_key, check_key("mask_key", mask_key))
-    reward = reward.to(torch.float64)
-    if not bool(reward.masked_fill(~valid, 0.0).isfinite().all()):
+    returns = trajectory_returns(reward.to(torch.float64), valid)
+    if not bool(returns.isfinite().all()):
         raise ValueError(f"entry {reward_key!r} contains NaN or inf values in valid steps")
-    return reward.masked_fill(~valid, 0.0).sum(-1)
+    return returns
 
 
 def _welch(new: torch.Tensor, old: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -35,6 +35,7 @@ import math
 import torch
 from tensordict import TensorDict
 
+from ..._trajectories import trajectory_returns
 from ...adaptation import ShrinkAndPerturb
 from ...detection.returns_test import returns_change_test
 from ...detection.schedule import NSDSchedule
@@ -65,7 +66,7 @@ def batch_noise_scale(batch: dict) -> torch.Tensor:
     the standard deviation of the per-iteration mean-return stream: the "measured scale" of
     the noise model the streaming detectors are calibrated on.
     """
-    per_traj = (batch["reward"].to(torch.float64) * batch["mask"]).sum(-1)  # [S, N]
+    per_traj = trajectory_returns(batch["reward"].to(torch.float64), batch["mask"])  # [S, N]
     return per_traj.std(-1) / math.sqrt(per_traj.shape[-1])
 
 
