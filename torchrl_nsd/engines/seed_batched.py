@@ -44,6 +44,7 @@ Examples:
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 from collections.abc import Sequence
@@ -67,7 +68,7 @@ from ..detection.schedule import NSDSchedule
 from ..estimators import PerDecisionISEstimator
 from ..objectives.gpomdp import gpomdp_surrogate
 from .result import RunResult
-from .trainer import NSDConfig, baseline_lr_scheduler, make_env, make_policy, schedule_kwargs
+from .trainer import NSDConfig, baseline_lr_scheduler, drift_schedule, make_env, make_policy, schedule_kwargs
 
 __all__ = ["SeedBatchedRunner"]
 
@@ -194,13 +195,75 @@ class SeedBatchedRunner:
             self.lr_schedulers.append(lr_sched)
         self.returns: list[list[float]] = [[] for _ in seeds]
         self.iteration = 0
-        self.observers = list(observers)
-        for obs in self.observers:
+        self.observers = []
+        self._bind(observers)
+
+    def _bind(self, observers: Sequence) -> None:
+        for obs in observers:
             if not callable(getattr(obs, "on_iteration", None)):
                 raise ValueError(f"an observer needs an on_iteration(runner, batch) method, got {obs!r}")
+        for obs in observers:
+            self.observers.append(obs)
             bind = getattr(obs, "bind", None)
             if bind is not None:
                 bind(self)
+
+    # ------------------------------------------------------------------ forking
+    def fork(self, cfg: NSDConfig | None = None, *, observers: Sequence = ()) -> SeedBatchedRunner:
+        """A copy of the runner as it stands, to continue under ``cfg`` with ``observers``.
+
+        Runs that differ only in what happens *later* (another drift onset or slope, another
+        length, other observers or adaptation arms bound from this iteration on) are bitwise
+        identical up to their branch point: train the shared prefix once, then fork each
+        branch (``tests/test_fork.py`` checks that a forked run equals the unshared run).
+
+        Args:
+            cfg: the branch's configuration; it may differ from the runner's only in
+                ``iterations`` and the drift (``drift``, ``drift_onset``, ``drift_slope``,
+                ``drift_duration``), and its drift must equal the runner's at every iteration
+                already run. Default: the runner's.
+            observers: bound to the copy (the runner's own observers are not copied).
+
+        Raises:
+            ValueError: ``cfg`` changes anything else, or its drift would have changed an
+                iteration already run.
+
+        Examples:
+            >>> from torchrl_nsd import NSDConfig
+            >>> cfg = NSDConfig(iterations=6, num_envs=4, horizon=10, activation=2, window=2, drift_onset=4,
+            ...                 num_resamples=50, progress_bar=False)
+            >>> trunk = SeedBatchedRunner(dataclasses.replace(cfg, drift=False), seeds=[0, 1])
+            >>> for _ in range(3):
+            ...     trunk.step()
+            >>> forked = trunk.fork(cfg).run()
+            >>> alone = SeedBatchedRunner(cfg, seeds=[0, 1]).run()
+            >>> [r.returns for r in forked] == [r.returns for r in alone]
+            True
+        """
+        cfg = self.cfg if cfg is None else cfg
+        if not isinstance(cfg, NSDConfig):
+            raise ValueError(f"cfg must be a NSDConfig, got {type(cfg).__name__}")
+        free = {"iterations", "drift", "drift_onset", "drift_slope", "drift_duration"}
+        changed = sorted(f.name for f in dataclasses.fields(cfg)
+                         if f.name not in free and getattr(cfg, f.name) != getattr(self.cfg, f.name))
+        if changed:
+            raise ValueError(f"a fork may change only {sorted(free)}; it changes {changed}")
+        if cfg.iterations < self.iteration:
+            raise ValueError(f"the runner is at iteration {self.iteration}, past the fork's {cfg.iterations} iterations")
+        past = torch.arange(self.iteration)
+        if not torch.equal(drift_schedule(cfg)(past), drift_schedule(self.cfg)(past)):
+            raise ValueError(f"the fork's drift differs from the runner's before iteration {self.iteration}")
+        own, self.observers = self.observers, []
+        try:
+            child = copy.deepcopy(self)
+        finally:
+            self.observers = own
+        child.cfg = cfg
+        child.configs = [dataclasses.replace(cfg, seed=s, progress_bar=False) for s in child.seeds]
+        for transform in child.drift:
+            transform.schedule = drift_schedule(cfg)
+        child._bind(observers)
+        return child
 
     # ------------------------------------------------------------------ policy
     def _stacked_params(self, seeds_idx: Sequence[int] | None = None) -> dict:

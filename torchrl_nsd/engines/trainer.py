@@ -37,7 +37,8 @@ from ..hooks.progress import IterationProgressBar
 from ..hooks.rng import RNGStateHook
 
 __all__ = [
-    "NSDConfig", "attach_nsd", "baseline_lr_scheduler", "make_detector", "make_env", "make_nsd_trainer", "make_policy",
+    "NSDConfig", "attach_nsd", "baseline_lr_scheduler", "drift_schedule", "make_detector", "make_env", "make_nsd_trainer",
+    "make_policy",
     "schedule_kwargs",
 ]
 
@@ -170,10 +171,16 @@ def make_env(cfg: NSDConfig) -> EnvBase:
     """The batched task of ``cfg`` with the drift transform (Eq. 28–29) when enabled."""
     task = TASKS[cfg.env]
     base = task.env_class(num_envs=cfg.num_envs, max_steps=cfg.horizon, seed=cfg.seed)
-    # both tasks observe their velocity in the paper's units: e applies as it is
+    return TransformedEnv(base, DriftTransform(drift_schedule(cfg), in_keys=["observation"], index=task.drift_index))
+
+
+def drift_schedule(cfg: NSDConfig) -> ClampedRamp:
+    """ν of ``cfg`` (Eq. 29): the clamped ramp, zero everywhere when ``cfg.drift`` is off.
+
+    Both tasks observe their velocity in the paper's units: e applies as it is.
+    """
     slope = cfg.drift_slope if cfg.drift else 0.0
-    schedule = ClampedRamp(onset=cfg.drift_onset, slope=slope, duration=cfg.drift_duration)
-    return TransformedEnv(base, DriftTransform(schedule, in_keys=["observation"], index=task.drift_index))
+    return ClampedRamp(onset=cfg.drift_onset, slope=slope, duration=cfg.drift_duration)
 
 
 def make_policy(env: EnvBase, hidden=(32, 32), init_scale: float = 1.0) -> ProbabilisticActor:

@@ -70,6 +70,15 @@ def batch_noise_scale(batch: dict) -> torch.Tensor:
     return per_traj.std(-1) / math.sqrt(per_traj.shape[-1])
 
 
+def observer_schedules(runner) -> list[NSDSchedule]:
+    """One :class:`NSDSchedule` per seed with the runner's k, K, ī and re-arming, no callbacks,
+    at the runner's iteration (an observer bound to a forked run sees the iterations from there)."""
+    schedules = [NSDSchedule(**schedule_kwargs(runner.cfg)) for _ in range(runner.num_seeds)]
+    for sched in schedules:
+        sched.iteration = runner.iteration
+    return schedules
+
+
 class ReturnsTestObserver:
     """The plain returns test under NSD-RL's schedule, one :class:`NSDSchedule` per seed.
 
@@ -91,7 +100,7 @@ class ReturnsTestObserver:
     def bind(self, runner) -> None:
         cfg = runner.cfg
         self.alpha, self.num_resamples = cfg.alpha, cfg.num_resamples
-        self.schedules = [NSDSchedule(**schedule_kwargs(cfg)) for _ in range(runner.num_seeds)]
+        self.schedules = observer_schedules(runner)
         self.generators = [torch.Generator().manual_seed(s + BOOTSTRAP_SEED_OFFSET) for s in runner.seeds[: runner.num_seeds]]
 
     def on_iteration(self, runner, batch: dict) -> None:

@@ -38,7 +38,7 @@ import torch
 
 from ..._validation import check_positive_int
 from ...detection.schedule import NSDSchedule
-from ...engines.trainer import schedule_kwargs
+from .observers import observer_schedules
 
 __all__ = ["FIXED_REFERENCE_SEED_OFFSET", "FixedReferenceObserver"]
 
@@ -74,7 +74,7 @@ class FixedReferenceObserver:
             raise ValueError("FixedReferenceObserver needs NSDConfig(detector=True)")
         n = runner.num_seeds
         self.activation = cfg.activation
-        self.schedules = [NSDSchedule(**schedule_kwargs(cfg)) for _ in range(n)]
+        self.schedules = observer_schedules(runner)
         self.generators = [torch.Generator().manual_seed(s + FIXED_REFERENCE_SEED_OFFSET) for s in runner.seeds[:n]]
         self.refs: list = [None] * n
         self._alarms_seen = [0] * n

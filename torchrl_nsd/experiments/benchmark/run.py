@@ -29,6 +29,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import torch
+
 from ...detection.cusum import arl0
 from ...envs.drift import DriftTransform
 from ...envs.parameter_drift import EnvParameterDrift
@@ -42,7 +44,7 @@ from .reference import FixedReferenceObserver
 from .scenarios import BenchmarkScenario, benchmark_scenarios
 
 __all__ = ["BENCHMARK_FORMAT_VERSION", "DETECTORS", "BenchmarkSpec", "BenchmarkTask", "calibrate_streaming",
-           "execute_task", "run_tasks"]
+           "execute_task", "execute_trunk", "run_tasks"]
 
 BENCHMARK_FORMAT_VERSION = 2  # 2: the fixed-reference detector, targets (reward, actuator), shrink_perturb
 DETECTORS = ("nsd_rl", "returns_test", "page_hinkley", "adwin", "nsd_fixed_ref")
@@ -91,9 +93,41 @@ class BenchmarkTask:
     seeds: list[int]
     overrides: dict
     calibration: dict
+    trunk: str | None = None
+    """A file holding the runner trained to :attr:`fork_iteration` (:func:`execute_trunk`): the
+    task forks it instead of training from iteration 0 (bitwise the same result)."""
 
     def config(self):
         return self.scenario.nsd_config(**self.overrides)
+
+    @property
+    def fork_iteration(self) -> int:
+        """Where the task's training branches from every task of the same config and seeds.
+
+        Before ī − 1 nothing of a scenario or arm has acted yet: no drift (every onset is at or
+        after ī), no detector armed, no arm bound (the observers see ī − 1: the streaming
+        detectors' noise scale and the fixed reference are taken from its batch). 0 when a
+        change comes earlier.
+        """
+        cfg = self.config()
+        if not isinstance(cfg.activation, int):
+            return 0
+        f = max(0, min([cfg.activation - 1, *self.scenario.changes]))
+        past = torch.arange(f)
+        return f if not bool(self.scenario.schedule()(past).any()) else 0
+
+    def trunk_config(self):
+        """The config the shared prefix trains under (no drift: zero before every onset anyway)."""
+        return dataclasses.replace(self.config(), drift=False, iterations=self.fork_iteration,
+                                   drift_onset=0, drift_slope=0.0, drift_duration=20)
+
+    @property
+    def trunk_key(self) -> str:
+        fp = config_fingerprint(self.trunk_config(), "batched")
+        fp["config"].pop("seed")
+        fp.update(benchmark_trunk=BENCHMARK_FORMAT_VERSION, seeds=list(self.seeds))
+        text = json.dumps(fp, sort_keys=True, separators=(",", ":"), default=str)
+        return hashlib.sha256(text.encode()).hexdigest()[:20]
 
     @property
     def key(self) -> str:
@@ -171,14 +205,16 @@ def _tests(history: list[dict]) -> list[list]:
 
 def execute_task(task: BenchmarkTask) -> dict:
     """Train one task in this process (one torch thread); per seed its returns and every detector's alarms."""
-    import torch
-
     from ...engines.seed_batched import SeedBatchedRunner
 
     torch.set_num_threads(1)
     start = time.perf_counter()
     observers = _observers(task)
-    runner = SeedBatchedRunner(task.config(), task.seeds, observers=observers)
+    if task.trunk is None:
+        runner = SeedBatchedRunner(task.config(), task.seeds, observers=observers)
+    else:
+        trunk = torch.load(task.trunk, weights_only=False)
+        runner = trunk.fork(task.config(), observers=observers)
     if task.scenario.target == "reward":  # the config's observation drift is zero: a reward drift instead
         runner.drift = [DriftTransform(task.scenario.schedule(), in_keys=["reward"])]
     elif task.scenario.target == "observation" and not task.scenario.config_ramp:
@@ -197,6 +233,47 @@ def execute_task(task: BenchmarkTask) -> dict:
             "tests": {"nsd_rl": _tests(runner.schedules[j].history), "returns_test": _tests(plain.schedules[j].history)},
         })
     return {"records": records, "seconds": time.perf_counter() - start}
+
+
+def execute_trunk(item: tuple) -> float:
+    """Train a task's shared prefix (:meth:`BenchmarkTask.trunk_config`) and save the runner to ``path``."""
+    from ...engines.seed_batched import SeedBatchedRunner
+
+    task, path = item
+    torch.set_num_threads(1)
+    start = time.perf_counter()
+    runner = SeedBatchedRunner(task.trunk_config(), task.seeds)
+    for _ in range(task.fork_iteration):
+        runner.step()
+    tmp = Path(f"{path}.tmp")
+    torch.save(runner, tmp)
+    tmp.replace(path)
+    return time.perf_counter() - start
+
+
+def _train_trunks(tasks: list, todo: list[int], out: Path, workers, progress: bool) -> dict[str, str]:
+    """Train once every prefix that two or more unfinished tasks share; ``{trunk_key: path}``."""
+    groups: dict[str, list[int]] = {}
+    for t in todo:
+        if tasks[t].fork_iteration > 0:
+            groups.setdefault(tasks[t].trunk_key, []).append(t)
+    shared = {key: ts for key, ts in groups.items() if len(ts) > 1}
+    if not shared:
+        return {}
+    trunk_dir = out / "trunks"
+    trunk_dir.mkdir(parents=True, exist_ok=True)
+    paths = {key: str(trunk_dir / f"{key}.pt") for key in shared}
+    missing = [key for key in shared if not Path(paths[key]).exists()]
+    items = [(tasks[shared[key][0]], paths[key]) for key in missing]
+    stream = _executors.local_map(execute_trunk, items, workers=workers)
+    if progress:
+        from tqdm.auto import tqdm
+
+        stream = tqdm(stream, total=len(items), desc="shared prefixes", unit="prefix")
+    for j, _, error in stream:
+        if error is not None:  # the tasks of that prefix train from iteration 0 instead
+            paths.pop(missing[j])
+    return paths
 
 
 def run_tasks(spec: BenchmarkSpec, out_dir: str | Path, *, workers: int | None = None, progress: bool = True) -> tuple[list, list, dict, int]:
@@ -224,6 +301,10 @@ def run_tasks(spec: BenchmarkSpec, out_dir: str | Path, *, workers: int | None =
     todo = [t for t, r in enumerate(results) if r is None]
     errors: dict[str, str] = {}
     if todo:
+        trunks = _train_trunks(tasks, todo, out, workers, progress)
+        for t in todo:
+            if tasks[t].fork_iteration > 0:
+                tasks[t].trunk = trunks.get(tasks[t].trunk_key)
         stream = _executors.local_map(execute_task, [tasks[t] for t in todo], workers=workers)
         sizes = [len(tasks[t].seeds) for t in todo]
         skipped = sum(len(tasks[t].seeds) for t in range(len(tasks)) if results[t] is not None)
@@ -236,5 +317,8 @@ def run_tasks(spec: BenchmarkSpec, out_dir: str | Path, *, workers: int | None =
                       "arm": task.arm, "seeds": task.seeds, "config": dataclasses.asdict(task.config()), **result}
             _write_atomic(run_dir / f"{task.key}.json", json.dumps(stored))
             results[todo[j]] = stored
+    if not errors:  # every branch of every prefix is done: the prefixes are not needed again
+        for path in (out / "trunks").glob("*.pt") if (out / "trunks").exists() else ():
+            path.unlink()
     return tasks, results, errors, len(todo) - len(errors)
 

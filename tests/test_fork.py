@@ -1,0 +1,86 @@
+"""Shared prefixes trained once: a forked run equals the run trained from iteration 0, bitwise."""
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from torchrl_nsd import NSDConfig
+from torchrl_nsd.engines import SeedBatchedRunner
+from torchrl_nsd.experiments.benchmark import BenchmarkScenario, BenchmarkSpec
+from torchrl_nsd.experiments.benchmark import run as run_module
+from torchrl_nsd.experiments.benchmark.run import execute_task, run_tasks
+from torchrl_nsd.experiments.benchmark.observers import ReturnsTestObserver
+
+SEEDS = [0, 1]
+
+
+def _cfg(**kw):
+    base = dict(iterations=24, num_envs=10, horizon=15, drift_onset=12, drift_slope=1.0, drift_duration=4,
+                activation=8, window=2, threshold=1, alpha=0.2, rearm_after=5, num_resamples=60, progress_bar=False)
+    base.update(kw)
+    return NSDConfig(**base)
+
+
+def _trunk(cfg, steps):
+    trunk = SeedBatchedRunner(dataclasses.replace(cfg, drift=False), SEEDS)
+    for _ in range(steps):
+        trunk.step()
+    return trunk
+
+
+def _summary(runner, results, observer):
+    return ([r.returns for r in results], [r.detections for r in results], observer.alarms(),
+            [dict(runner.policies[j].named_parameters())["module.0.module.0.0.weight"].detach().clone() for j in range(2)])
+
+
+@pytest.mark.parametrize("branch", [dict(), dict(drift_onset=9, drift_slope=-2.0, iterations=20)])
+def test_forked_branches_equal_unshared_runs(branch):
+    """Two branches of one trunk, each with its own observer, against the same runs from scratch."""
+    trunk = _trunk(_cfg(), 7)
+    cfg = _cfg(**branch)
+    alone_obs, fork_obs = ReturnsTestObserver(), ReturnsTestObserver()
+    alone = SeedBatchedRunner(cfg, SEEDS, observers=[alone_obs])
+    want = _summary(alone, alone.run(), alone_obs)
+    forked = trunk.fork(cfg, observers=[fork_obs])
+    got = _summary(forked, forked.run(), fork_obs)
+    assert got[:3] == want[:3]
+    assert all(torch.equal(a, b) for a, b in zip(got[3], want[3]))
+    assert any(want[1]) or any(want[2])  # the branches do alarm: the comparison covers the detectors
+    assert trunk.iteration == 7 and len(trunk.returns[0]) == 7  # the trunk itself is untouched
+
+
+def test_fork_refuses_what_would_change_the_past():
+    trunk = _trunk(_cfg(), 7)
+    with pytest.raises(ValueError, match="window"):
+        trunk.fork(_cfg(window=3))
+    with pytest.raises(ValueError, match="before iteration 7"):
+        trunk.fork(_cfg(drift_onset=5))
+    with pytest.raises(ValueError, match="past the fork"):
+        trunk.fork(_cfg(iterations=5))
+    with pytest.raises(ValueError, match="NSDConfig"):
+        trunk.fork({"iterations": 3})
+
+
+def test_benchmark_with_shared_prefixes_equals_the_unshared_tasks(tmp_path, monkeypatch):
+    """``run_tasks`` trains the prefix shared by an observation step, a reward step (two arms) and
+    an actuator fault once; every task's record equals ``execute_task`` from iteration 0."""
+    tiny = dict(num_envs=6, horizon=8)
+    common = dict(env="pendulum", iterations=30, activation=10, threshold=2, alpha=0.2, config=tiny)
+    scenarios = [
+        BenchmarkScenario("obs-step", "", terms=(("step", 12, 1.0),), changes=(12,), **common),
+        BenchmarkScenario("reward-step", "", terms=(("step", 10, -0.5),), changes=(10,), target="reward",
+                          arms=("none", "oracle_reset"), **common),
+        BenchmarkScenario("fault", "", terms=(("step", 15, -1.0),), changes=(15,), target="max_torque", **common),
+    ]
+    monkeypatch.setattr(run_module, "benchmark_scenarios", lambda quick: {s.name: s for s in scenarios})
+    spec = BenchmarkSpec(seeds=2, overrides=dict(num_resamples=30))
+    tasks, results, errors, computed = run_tasks(spec, tmp_path, workers=0, progress=False)
+    assert not errors and computed == len(tasks) == 4
+    assert {t.fork_iteration for t in tasks} == {9}  # ī − 1
+    assert len({t.trunk_key for t in tasks}) == 1 and all(t.trunk is not None for t in tasks)
+    assert not list((tmp_path / "trunks").glob("*.pt"))  # removed once every branch is done
+    for task, stored in zip(tasks, results):
+        task.trunk = None
+        assert execute_task(task)["records"] == stored["records"], (task.scenario.name, task.arm)
