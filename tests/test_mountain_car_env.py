@@ -11,6 +11,8 @@ from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.envs.utils import check_env_specs
 
+from torchrl_nsd.envs import Step
+from torchrl_nsd.envs.parameter_drift import EnvParameterDrift
 from torchrl_nsd.envs.mountain_car import (
     PAPER_VELOCITY_SCALE,
     VALLEY_FLOOR,
@@ -33,15 +35,19 @@ def _energy_pumping(td: TensorDict) -> TensorDict:
 
 
 class TestMountainCarDynamics:
-    @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-    def test_matches_gymnasium(self, dtype):
+    @pytest.mark.parametrize("dtype, power", [(torch.float32, None), (torch.float64, None), (torch.float64, 0.001125)])
+    def test_matches_gymnasium(self, dtype, power):
         env = VectorMountainCarEnv(len(STARTS), max_steps=300, dtype=dtype, seed=0)
+        if power is not None:  # the benchmark's dynamics change, against gymnasium's env of that power
+            EnvParameterDrift("power", Step(onset=0, magnitude=power - env.power)).set_clock(env, 0)
         td = _set_state(env, STARTS)
         gyms = []
         for s in STARTS:
             g = gym.make("MountainCarContinuous-v0").unwrapped
             g.reset(seed=0)
             g.state = np.array(s, dtype=np.float32)
+            if power is not None:
+                g.power = power
             gyms.append(g)
         rng = np.random.default_rng(0)
         alive = np.ones(len(STARTS), dtype=bool)

@@ -12,6 +12,8 @@ from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.envs.utils import check_env_specs
 
+from torchrl_nsd.envs import Step
+from torchrl_nsd.envs.parameter_drift import EnvParameterDrift
 from torchrl_nsd.envs.pendulum import VectorPendulumEnv, angle_normalize
 
 # (theta, theta_dot): rest, upright, near both speed limits, several turns away from 0
@@ -23,21 +25,30 @@ def _set_state(env: VectorPendulumEnv, states) -> TensorDict:
     return env.reset(TensorDict({"state": state}, env.batch_size), set_state=True)
 
 
-def _gym_pendulums(states):
+def _gym_pendulums(states, params=None):
     envs = []
     for s in states:
         g = gym.make("Pendulum-v1").unwrapped
         g.reset(seed=0)
         g.state = np.array(s, dtype=np.float64)
+        for name, value in (params or {}).items():
+            setattr(g, name, value)
         envs.append(g)
     return envs
 
 
-def _compare_with_gym(dtype: torch.dtype, steps: int, seed: int = 0):
-    """Max |obs - gym obs|, |reward - gym reward|, |state - gym state| over ``steps``."""
+def _compare_with_gym(dtype: torch.dtype, steps: int, seed: int = 0, params=None, gym_params=None):
+    """Max |obs - gym obs|, |reward - gym reward|, |state - gym state| over ``steps``.
+
+    ``params``: physical parameters set on gymnasium's env and, on ours, by an
+    :class:`EnvParameterDrift` step at clock 0 (the benchmark's dynamics changes); ``gym_params``
+    (default ``params``): on gymnasium's only.
+    """
     env = VectorPendulumEnv(len(STARTS), max_steps=steps, dtype=dtype, seed=0)
+    for name, value in (params or {}).items():
+        EnvParameterDrift(name, Step(onset=0, magnitude=value - getattr(env, name))).set_clock(env, 0)
     td = _set_state(env, STARTS)
-    gyms = _gym_pendulums(STARTS)
+    gyms = _gym_pendulums(STARTS, params if gym_params is None else gym_params)
     rng = np.random.default_rng(seed)
     err = np.zeros(3)
     for _ in range(steps):
@@ -68,6 +79,16 @@ class TestPendulumDynamics:
         assert state_err < 1e-9
         assert reward_err < 1e-9
         assert obs_err < 1e-6  # gymnasium casts its observation to float32
+
+    @pytest.mark.parametrize("params", [{"g": 12.5}, {"m": 1.25}, {"l": 1.25}, {"max_torque": 1.0},
+                                        {"g": 8.0, "m": 0.7, "l": 1.4}])
+    def test_parameter_drift_matches_gymnasium_with_the_same_parameters(self, params):
+        # 1e-5: with l = 1.4 (not a binary fraction) round-off grows along the chaotic swing (state 2.5e-7,
+        # reward 1.2e-6 measured; exact parameters agree to 1e-9)
+        obs_err, reward_err, state_err = _compare_with_gym(torch.float64, 200, params=params)
+        assert state_err < 1e-5 and reward_err < 1e-5 and obs_err < 1e-5
+        # the oracle can tell: gymnasium with the changed parameters is far from our unchanged env
+        assert _compare_with_gym(torch.float64, 200, gym_params=params)[2] > 1e-2
 
     def test_matches_gymnasium_float32_short_horizon(self):
         # float32 round-off grows along the (chaotic) swing-up; 20 steps stay tight

@@ -3,7 +3,7 @@
 :class:`~torchrl_nsd.envs.DriftTransform` perturbs what the agent observes or is rewarded
 (sensor drift, reward change); :class:`EnvParameterDrift` changes the *dynamics*: it sets a
 numeric attribute the env's pure-tensor ``dynamics`` reads (Pendulum's ``g``, ``m``, ``l``,
-``max_torque``; Mountain Car's ``force``, ``gravity``) to ``base + schedule(clock)``. An actuator
+``max_torque``; Mountain Car's ``power``) to ``base + schedule(clock)``. An actuator
 fault (a weaker motor) is ``EnvParameterDrift("max_torque", Step(onset, -1.0))`` on Pendulum
 (torques clipped to ±1 instead of ±2; the action spec's bounds are left as they were).
 

@@ -14,6 +14,13 @@ Car, Eq. 28), built from :mod:`torchrl_nsd.envs.schedules`:
 * ``pendulum-reward-step``: a reward change, −0.1 per step from i* = 300 (the dynamics and what the
   policy observes are unchanged: only the returns move, by −20);
 * ``pendulum-actuator-fault``: a dynamics change, the maximal torque halved (2 → 1) at i* = 300;
+* ``pendulum-paper-e0.15-c30``, ``pendulum-paper-c10``, ``pendulum-paper-onset200``: the paper's
+  other Pendulum rows of Table 4 (ramps e = 0.15, c = 30; e = 0.2, c = 10; i* = 200 with ī = 150);
+* ``pendulum-ramp-e{0.01,0.02,0.05,0.1}``: ramps of the paper's duration c = 20, slower (plateau
+  20 e: 0.2 to 2 rad/s against the paper's 4);
+* ``pendulum-gravity`` / ``-mass`` / ``-length``, ``mountain_car-power``: changes of the dynamics
+  P themselves (the paper's Section 3 speaks of a change of P): g 10 → 12.5, m 1 → 1.25,
+  l 1 → 1.25, Mountain Car's engine power 0.0015 → 0.001125, steps at i*;
 * ``pendulum-learning-fast``: the paper's ramp while the policy still learns fast: armed at ī = 20
   with no regime learning rate (Adam at 0.005 throughout), i* = 100: consecutive policies differ,
   the regime where NSD-RL's importance sampling is meant to matter.
@@ -25,7 +32,7 @@ Examples:
     >>> s.schedule()(torch.tensor([254, 255]))
     tensor([0., 1.])
     >>> [c.changes for c in benchmark_scenarios(quick=True).values()][-4:]
-    [(), (80,), (80,), (50,)]
+    [(80,), (80,), (50,), (50,)]
 """
 from __future__ import annotations
 
@@ -47,11 +54,12 @@ EXTRA_ARMS = ("shrink_perturb",)
 """Further arms: :class:`~torchrl_nsd.adaptation.ShrinkAndPerturb` (λ = 0.8, σ = 0.01, then the
 Adam reset) on NSD-RL's alarm."""
 
-TARGETS = ("observation", "reward", "max_torque")
+TARGETS = ("observation", "reward", "max_torque", "g", "m", "l", "power")
 """What a scenario's drift changes: the observed velocity (sensor drift, Eq. 28), the reward
-(``DriftTransform(in_keys=["reward"])``: an additive offset per step) or Pendulum's maximal torque
-(an actuator fault, :class:`~torchrl_nsd.envs.parameter_drift.EnvParameterDrift`: the offset is
-added to 2.0)."""
+(``DriftTransform(in_keys=["reward"])``: an additive offset per step) or a parameter of the
+dynamics (:class:`~torchrl_nsd.envs.parameter_drift.EnvParameterDrift`: the offset is added to the
+env's value): Pendulum's maximal torque (2.0: an actuator fault), gravity ``g`` (10), mass ``m``
+(1) and length ``l`` (1); Mountain Car's engine ``power`` (0.0015)."""
 
 
 @dataclass(frozen=True)
@@ -138,12 +146,12 @@ def benchmark_scenarios(quick: bool = False) -> dict[str, BenchmarkScenario]:
         pend, act, onset, gap = {"num_envs": 50, "horizon": 100}, 60, 80, 60
         car, car_act, car_onset = {"num_envs": 50, "horizon": 200}, 30, 50
         after, stat_act, stat_iter = 40, 20, 120
-        fast_act, fast_onset = 10, 50
+        fast_act, fast_onset, earlier = 10, 50, 60
     else:
         pend, act, onset, gap = {"num_envs": 100, "horizon": 200}, 250, 300, 80
         car, car_act, car_onset = {"num_envs": 100, "horizon": 500}, 50, 100
         after, stat_act, stat_iter = 100, 100, 500
-        fast_act, fast_onset = 20, 100
+        fast_act, fast_onset, earlier = 20, 100, 200
     k = 10
     steps = [(onset + j * gap, m) for j, m in enumerate((1.0, -1.0, 1.0))]
     out = [
@@ -171,6 +179,22 @@ def benchmark_scenarios(quick: bool = False) -> dict[str, BenchmarkScenario]:
     out.append(BenchmarkScenario(
         "pendulum-actuator-fault", "Pendulum, actuator fault: max torque 2 -> 1 at i*", "pendulum",
         onset + after, act, (("step", onset, -1.0),), (onset,), ARMS + EXTRA_ARMS, config=pend, target="max_torque"))
+    # the paper's other Table 4 configurations (e = 0.15, c = 30; c = 10; i* = 200, ī = 150)
+    for name, e, c, at in (("e0.15-c30", 0.15, 30, onset), ("c10", 0.2, 10, onset), ("onset200", 0.2, 20, earlier)):
+        out.append(BenchmarkScenario(
+            f"pendulum-paper-{name}", f"Pendulum, Section 6 ramp e = {e}, c = {c}, i* = {at}", "pendulum",
+            at + after, act - (onset - at), (("ramp", at, e, c),), (at,), config=pend))
+    for e in (0.01, 0.02, 0.05, 0.1):  # slower ramps of the paper's length c = 20: plateau 20 e
+        out.append(BenchmarkScenario(
+            f"pendulum-ramp-e{e}", f"Pendulum, ramp e = {e}, c = 20 (plateau {20 * e:g} rad/s)", "pendulum",
+            onset + after, act, (("ramp", onset, e, 20),), (onset,), config=pend))
+    for target, base, what in (("g", 10.0, "gravity"), ("m", 1.0, "mass"), ("l", 1.0, "length")):
+        out.append(BenchmarkScenario(
+            f"pendulum-{what}", f"Pendulum, dynamics: {what} {target} {base:g} -> {1.25 * base:g} at i*", "pendulum",
+            onset + after, act, (("step", onset, 0.25 * base),), (onset,), config=pend, target=target))
+    out.append(BenchmarkScenario(
+        "mountain_car-power", "Mountain Car, dynamics: engine power 0.0015 -> 0.001125 at i*", "mountain_car",
+        car_onset + after, car_act, (("step", car_onset, -0.25 * 0.0015),), (car_onset,), config=car, target="power"))
     out.append(BenchmarkScenario(
         "pendulum-learning-fast", "Pendulum, Section 6 ramp while learning fast (no regime lr, armed at 20)",
         "pendulum", fast_onset + after, fast_act, (("ramp", fast_onset, 0.2, 20),), (fast_onset,),
