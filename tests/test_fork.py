@@ -8,6 +8,7 @@ import torch
 
 from torchrl_nsd import NSDConfig
 from torchrl_nsd.engines import SeedBatchedRunner
+from torchrl_nsd.engines.branching import branch_point, run_branched
 from torchrl_nsd.experiments.benchmark import BenchmarkScenario, BenchmarkSpec
 from torchrl_nsd.experiments.benchmark import run as run_module
 from torchrl_nsd.experiments.benchmark.run import execute_task, run_tasks
@@ -53,8 +54,10 @@ def test_forked_branches_equal_unshared_runs(branch):
 
 def test_fork_refuses_what_would_change_the_past():
     trunk = _trunk(_cfg(), 7)
-    with pytest.raises(ValueError, match="window"):
-        trunk.fork(_cfg(window=3))
+    with pytest.raises(ValueError, match="lr"):
+        trunk.fork(_cfg(lr=0.01))
+    with pytest.raises(ValueError, match="past an activation"):
+        _trunk(_cfg(), 9).fork(_cfg(window=3))  # armed at 8: its window has acted
     with pytest.raises(ValueError, match="before iteration 7"):
         trunk.fork(_cfg(drift_onset=5))
     with pytest.raises(ValueError, match="past the fork"):
@@ -84,3 +87,27 @@ def test_benchmark_with_shared_prefixes_equals_the_unshared_tasks(tmp_path, monk
     for task, stored in zip(tasks, results):
         task.trunk = None
         assert execute_task(task)["records"] == stored["records"], (task.scenario.name, task.arm)
+
+
+@pytest.mark.parametrize("changes", [dict(detector=False), dict(detector=False, baseline_regime_lr=True),
+                                     dict(window=3, threshold=2), dict(activation=9)])
+def test_forked_detection_equals_unshared_runs(changes):
+    """A fork before ī may change the detection (NSD-RL or the baseline, k, K, ī): rebuilt as of the fork."""
+    cfg = _cfg(**changes)
+    forked = _trunk(_cfg(), 8).fork(cfg).run()
+    alone = SeedBatchedRunner(cfg, SEEDS).run()
+    assert [r.returns for r in forked] == [r.returns for r in alone]
+    assert [r.detections for r in forked] == [r.detections for r in alone]
+
+
+def test_run_branched_equals_each_run_alone():
+    """A tree: NSD-RL and the baseline part at ī = 8, two ramps of one onset at 13 (and the c = 2 ramp
+    from the c = 4 one at 15), a later onset at 16; every leaf equals its run alone."""
+    configs = [_cfg(), _cfg(detector=False), _cfg(drift_duration=2), _cfg(drift_onset=15), _cfg(drift_slope=0.5)]
+    assert [branch_point(configs[0], c) for c in configs[1:]] == [8, 15, 13, 13]
+    got = run_branched(configs, SEEDS)
+    for cfg, results in zip(configs, got):
+        alone = SeedBatchedRunner(cfg, SEEDS).run()
+        assert [r.returns for r in results] == [r.returns for r in alone]
+        assert [r.detections for r in results] == [r.detections for r in alone]
+    assert any(r.detections for rs in got for r in rs)

@@ -47,6 +47,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import time
+import warnings
 from collections.abc import Sequence
 
 import torch
@@ -101,6 +102,21 @@ def _stacked_forward(module: nn.Module, params: dict, x: torch.Tensor, prefix: s
         return module(x)  # activation: elementwise, nothing per seed
     own = {k[len(prefix):]: v for k, v in params.items() if k.startswith(prefix)}
     return vmap(lambda p, y: functional_call(module, p, (y,)))(own, x)
+
+
+FORK_DRIFT_FIELDS = frozenset({"iterations", "drift", "drift_onset", "drift_slope", "drift_duration"})
+"""What :meth:`SeedBatchedRunner.fork` may change at any iteration (the drift only where it has not acted)."""
+
+FORK_DETECTION_FIELDS = frozenset({
+    "detector", "activation", "window", "alpha", "threshold", "num_resamples", "rearm_after", "regime_lr",
+    "baseline_regime_lr",
+})
+"""What :meth:`SeedBatchedRunner.fork` may change before the activation ī: nothing of it has acted yet."""
+
+
+def _activation(cfg: NSDConfig) -> float:
+    """ī of ``cfg`` as a number (``"auto"``: 0, it may arm at any iteration)."""
+    return cfg.activation if isinstance(cfg.activation, int) else 0
 
 
 class SeedBatchedRunner:
@@ -176,27 +192,37 @@ class SeedBatchedRunner:
         )
         # Algorithm 1 per seed: the schedule (it holds the stored batches), the adaptation of
         # this seed's Adam and the seed's bootstrap stream, as NonStationarityDetector has them
+        self.estimator = PerDecisionISEstimator()
+        self.returns: list[list[float]] = [[] for _ in seeds]
+        self.iteration = 0
+        self._build_detection()
+        self.observers = []
+        self._bind(observers)
+
+    def _build_detection(self) -> None:
+        """Each seed's schedule, adaptation and bootstrap stream (or baseline learning-rate
+        schedule), as of :attr:`iteration` (the detection of a run that has not armed yet)."""
         self.schedules: list[NSDSchedule | None] = []
         self.adaptations: list[OptimizerReset | None] = []
         self.generators: list[torch.Generator | None] = []
         self.lr_schedulers: list = []
-        self.estimator = PerDecisionISEstimator()
         for c, policy, opt in zip(self.configs, self.policies, self.optimizers):
             sched = adapt = gen = lr_sched = None
             if c.detector:
                 adapt = OptimizerReset(opt, regime_lr=c.regime_lr, params=policy.parameters())
                 sched = NSDSchedule(**schedule_kwargs(c), on_arm=[adapt.on_arm], on_alarm=[adapt.on_alarm])
+                sched.iteration = self.iteration
                 gen = torch.Generator().manual_seed(int(c.seed))
             elif c.baseline_regime_lr:
                 lr_sched = baseline_lr_scheduler(opt, c)
+                with warnings.catch_warnings():  # torch warns of a step before the first optimizer step
+                    warnings.simplefilter("ignore", UserWarning)
+                    for _ in range(self.iteration):  # one step per update already made (factor 1 before ī)
+                        lr_sched.step()
             self.schedules.append(sched)
             self.adaptations.append(adapt)
             self.generators.append(gen)
             self.lr_schedulers.append(lr_sched)
-        self.returns: list[list[float]] = [[] for _ in seeds]
-        self.iteration = 0
-        self.observers = []
-        self._bind(observers)
 
     def _bind(self, observers: Sequence) -> None:
         for obs in observers:
@@ -218,15 +244,17 @@ class SeedBatchedRunner:
         branch (``tests/test_fork.py`` checks that a forked run equals the unshared run).
 
         Args:
-            cfg: the branch's configuration; it may differ from the runner's only in
-                ``iterations`` and the drift (``drift``, ``drift_onset``, ``drift_slope``,
-                ``drift_duration``), and its drift must equal the runner's at every iteration
-                already run. Default: the runner's.
+            cfg: the branch's configuration. It may differ from the runner's in
+                ``iterations`` and the drift (:data:`FORK_DRIFT_FIELDS`) if its drift equals the
+                runner's at every iteration already run, and in the detection
+                (:data:`FORK_DETECTION_FIELDS`: NSD-RL or the baseline, ī, k, K, α, ...) while
+                neither run has reached its activation ī (the detection is then rebuilt, as
+                of this iteration). Default: the runner's.
             observers: bound to the copy (the runner's own observers are not copied).
 
         Raises:
-            ValueError: ``cfg`` changes anything else, or its drift would have changed an
-                iteration already run.
+            ValueError: ``cfg`` changes anything else, or a change that would have acted on
+                an iteration already run.
 
         Examples:
             >>> from torchrl_nsd import NSDConfig
@@ -243,11 +271,14 @@ class SeedBatchedRunner:
         cfg = self.cfg if cfg is None else cfg
         if not isinstance(cfg, NSDConfig):
             raise ValueError(f"cfg must be a NSDConfig, got {type(cfg).__name__}")
-        free = {"iterations", "drift", "drift_onset", "drift_slope", "drift_duration"}
-        changed = sorted(f.name for f in dataclasses.fields(cfg)
-                         if f.name not in free and getattr(cfg, f.name) != getattr(self.cfg, f.name))
-        if changed:
-            raise ValueError(f"a fork may change only {sorted(free)}; it changes {changed}")
+        changed = {f.name for f in dataclasses.fields(cfg) if getattr(cfg, f.name) != getattr(self.cfg, f.name)}
+        if changed - FORK_DRIFT_FIELDS - FORK_DETECTION_FIELDS:
+            raise ValueError(f"a fork may change only {sorted(FORK_DRIFT_FIELDS | FORK_DETECTION_FIELDS)}; "
+                             f"it changes {sorted(changed - FORK_DRIFT_FIELDS - FORK_DETECTION_FIELDS)}")
+        rebuild = bool(changed & FORK_DETECTION_FIELDS)
+        if rebuild and not self.iteration <= min(_activation(self.cfg), _activation(cfg)):
+            raise ValueError(f"the runner is at iteration {self.iteration}, past an activation: a fork may "
+                             f"change the detection ({sorted(changed & FORK_DETECTION_FIELDS)}) only before it")
         if cfg.iterations < self.iteration:
             raise ValueError(f"the runner is at iteration {self.iteration}, past the fork's {cfg.iterations} iterations")
         past = torch.arange(self.iteration)
@@ -262,6 +293,8 @@ class SeedBatchedRunner:
         child.configs = [dataclasses.replace(cfg, seed=s, progress_bar=False) for s in child.seeds]
         for transform in child.drift:
             transform.schedule = drift_schedule(cfg)
+        if rebuild:
+            child._build_detection()
         child._bind(observers)
         return child
 
