@@ -22,6 +22,7 @@ from .cusum import WindowedCUSUM, arl0, expected_delay, threshold_for_arl0
 from .schedule import MIN_EFFECTIVE_SAMPLE_SIZE, NSDSchedule
 from .returns_test import episode_returns, returns_change_test
 from .streaming import ADWINDetector, CalibrationResult, PageHinkleyDetector, StreamingDetector
+from .streaming_schedule import StreamingSchedule
 from .renyi import log_d2_categorical, log_d2_gaussian
 from .target_policy import optimal_target_categorical, optimal_target_gaussian
 
@@ -33,6 +34,7 @@ __all__ = [
     "CalibrationResult",
     "PageHinkleyDetector",
     "StreamingDetector",
+    "StreamingSchedule",
     "episode_returns",
     "returns_change_test",
     "MIN_EFFECTIVE_SAMPLE_SIZE",
