@@ -39,6 +39,7 @@ from ..._trajectories import trajectory_returns
 from ...adaptation import ShrinkAndPerturb
 from ...detection.returns_test import returns_change_test
 from ...detection.schedule import NSDSchedule
+from ...detection.streaming_schedule import StreamingSchedule
 from ...engines.trainer import schedule_kwargs
 
 __all__ = [
@@ -131,47 +132,38 @@ class StreamingObserver:
             standard deviation ``value_scale`` on a stationary run, the noise model of the
             calibration.
 
-    From ī on, each seed's detector is fed one value per iteration; after an alarm at ``i``
-    it is silent until ``i + rearm_after`` (the run's), then starts afresh, as NSD-RL re-arms.
+    Each seed's stream is a :class:`~torchrl_nsd.detection.StreamingSchedule` (armed at ī, one
+    value per iteration, silent ``rearm_after`` iterations after an alarm, then a fresh detector,
+    as NSD-RL re-arms; ī and ``rearm_after`` are the run's), fed the seed's mean return and
+    :func:`batch_noise_scale`.
     """
 
     def __init__(self, detector_cls, params: dict, *, name: str, value_scale: float = 1.0):
         self.detector_cls, self.params, self.name, self.value_scale = detector_cls, dict(params), name, float(value_scale)
 
     def bind(self, runner) -> None:
-        cfg, n = runner.cfg, runner.num_seeds
-        self.activation, self.rearm_after = cfg.activation, cfg.rearm_after
-        if not isinstance(self.activation, int):
+        cfg = runner.cfg
+        if not isinstance(cfg.activation, int):
             raise ValueError("StreamingObserver needs a fixed activation iteration, not 'auto'")
-        self.detectors = [None] * n
-        self.resume = [self.activation] * n
-        self.scale: torch.Tensor | None = None
-        self._last_scale: torch.Tensor | None = None
-        self.values: list[list[float]] = [[] for _ in range(n)]
-        self._alarms: list[list[int]] = [[] for _ in range(n)]
+        self.schedules = [
+            StreamingSchedule(self.detector_cls, self.params, activation=cfg.activation, rearm_after=cfg.rearm_after,
+                              value_scale=self.value_scale)
+            for _ in range(runner.num_seeds)
+        ]
+
+    @property
+    def values(self) -> list[list[float]]:
+        """Per seed, the values fed to its detectors."""
+        return [[r["value"] for r in s.history if r["value"] is not None] for s in self.schedules]
 
     def on_iteration(self, runner, batch: dict) -> None:
-        i, n = runner.iteration, len(self.detectors)
-        if i < self.activation:
-            self._last_scale = batch_noise_scale(batch)[:n]
-            return
-        if self.scale is None:
-            self.scale = self._last_scale if self._last_scale is not None else batch_noise_scale(batch)[:n]
-        returns = batch["returns"].tolist()
-        for j in range(n):
-            if i < self.resume[j]:
-                continue
-            if self.detectors[j] is None:
-                self.detectors[j] = self.detector_cls(**self.params)
-            value = self.value_scale * returns[j] / max(float(self.scale[j]), 1e-12)
-            self.values[j].append(value)
-            if self.detectors[j].update(value):
-                self._alarms[j].append(i)
-                self.detectors[j], self.resume[j] = None, i + self.rearm_after
+        returns, scales = batch["returns"].tolist(), batch_noise_scale(batch).tolist()
+        for j, sched in enumerate(self.schedules):
+            sched.update(returns[j], noise_scale=scales[j])
 
     def alarms(self) -> list[list[int]]:
         """Per seed, the alarm iterations."""
-        return [list(a) for a in self._alarms]
+        return [list(s.detections) for s in self.schedules]
 
 
 class NoAdaptation:
