@@ -41,29 +41,22 @@ sees only the iterations that completed episodes. The assembler's pending fragme
 from __future__ import annotations
 
 import logging
-import warnings
 from collections.abc import Callable, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.trainers import TrainerHookBase
 
-from .._trajectories import batch_mean_return
-from .._validation import check_bool, check_choice, check_key, check_positive_int, check_probability, check_seed
+from .._validation import check_key, check_positive_int, check_probability, check_seed
 from ..adaptation import OptimizerReset
 from ..detection.change_tests import resolve_change_test
 from ..detection.policy_support import check_supported_policy
 from ..detection.schedule import NSDSchedule
-from ..estimators import EpisodeAssembler, PerDecisionISEstimator
+from ..estimators import PerDecisionISEstimator
+from ._episodes import LAYOUTS, _EpisodeHook
 
 __all__ = ["FEW_EPISODES", "LAYOUTS", "NonStationarityDetector"]
 
 logger = logging.getLogger(__name__)
-
-LAYOUTS = ("auto", "rows")
-"""``"auto"``: any collector batch, whole episodes only; ``"rows"``: every row is one trajectory
-from ``t = 0`` (steps after its first done are ignored, a row without a done is a trajectory of
-horizon ``T``), the layout of :mod:`torchrl_nsd._trajectories`."""
 
 FEW_EPISODES = 10
 """Below this many complete episodes per batch the detector warns (once) that its tests are weak."""
@@ -82,7 +75,7 @@ def _as_tensordict(value, batch_size) -> TensorDictBase:
     return TensorDict(value, batch_size=[int(s) for s in batch_size])
 
 
-class NonStationarityDetector(TrainerHookBase):
+class NonStationarityDetector(_EpisodeHook):
     """PG-NSD-RL's change detector and adaptation (Algorithm 1) as a trainer hook.
 
     Args:
@@ -217,13 +210,10 @@ class NonStationarityDetector(TrainerHookBase):
         self.estimator = estimator
         self.action_key = check_key("action_key", action_key)
         self.generator = torch.Generator().manual_seed(int(check_seed("seed", seed)))
-        self.layout = check_choice("layout", layout, LAYOUTS)
-        self.min_episodes = check_positive_int("min_episodes", min_episodes, minimum=2)
-        self.assembler = EpisodeAssembler(
-            keys=self._snapshot_keys(), done_key=estimator.done_key, mask_key=estimator.mask_key,
-            first_batch_starts_episodes=check_bool("first_batch_starts_episodes", first_batch_starts_episodes),
+        self._init_episodes(
+            keys=self._snapshot_keys(), done_key=estimator.done_key, mask_key=estimator.mask_key, layout=layout,
+            min_episodes=min_episodes, first_batch_starts_episodes=first_batch_starts_episodes,
         )
-        self._warned: set[str] = set()
 
     # -- views of the schedule -------------------------------------------------------
     @property
@@ -254,20 +244,9 @@ class NonStationarityDetector(TrainerHookBase):
     def activation(self):
         return self.schedule.activation
 
-    @property
-    def optimizer(self):
-        """The (first) optimizer the adaptation acts on, once bound."""
-        opts = getattr(self.adaptation, "optimizers", None)
-        return opts[0] if opts else None
-
     def register(self, trainer, name: str = "nsd_detector") -> None:
         """Append the hook to ``trainer`` (stage ``"pre_steps_log"``) and checkpoint its state."""
-        if getattr(self.adaptation, "bound", True) is False:
-            if getattr(trainer, "optimizer", None) is None:
-                raise ValueError("the trainer has no optimizer: pass optimizer= to NonStationarityDetector")
-            self.adaptation.bind(trainer.optimizer, list(self.policy.parameters()))
-        trainer.register_op("pre_steps_log", self)
-        trainer.register_module(name, self)
+        self._register(trainer, name, list(self.policy.parameters()))
 
     # -- Algorithm 1 -----------------------------------------------------------------
     def _snapshot_keys(self) -> list:
@@ -282,28 +261,6 @@ class NonStationarityDetector(TrainerHookBase):
     def _snapshot(self, batch: TensorDictBase) -> TensorDictBase:
         return batch.select(*self._snapshot_keys(), strict=False).clone()
 
-    def episodes(self, batch: TensorDictBase) -> TensorDictBase:
-        """``D_i``: the complete episodes of ``batch`` as an ``[n_episodes, T]`` TensorDict.
-
-        With ``layout="rows"``, or when each row of ``batch`` is one whole episode from ``t = 0``,
-        this is ``batch`` itself; otherwise the episodes the assembler completes with it (its
-        pending fragments advance: call it once per batch, as :meth:`step` does).
-        """
-        if self.layout == "rows":
-            if batch.batch_dims < 2:
-                raise ValueError(f"layout='rows' needs [n_traj, T] batches, got batch_size={list(batch.batch_size)}")
-            return batch
-        try:
-            episodes = self.assembler(batch)
-        except (KeyError, ValueError) as err:
-            raise ValueError(f"NSD-RL iteration {self.iteration}: {err}") from None
-        return batch if self.assembler.rows_are_episodes else episodes
-
-    def _warn_once(self, what: str, message: str) -> None:
-        if what not in self._warned:
-            self._warned.add(what)
-            warnings.warn(message, UserWarning, stacklevel=3)
-
     def _params(self) -> TensorDictBase:
         return TensorDict.from_module(self.policy).data
 
@@ -317,13 +274,8 @@ class NonStationarityDetector(TrainerHookBase):
         est = self.estimator
         d_i = self.episodes(batch)
         n = int(d_i.batch_size[0])
-        if n:
-            try:
-                mean = batch_mean_return(d_i, est.reward_key, est.done_key, est.mask_key)
-            except ValueError as err:
-                raise ValueError(f"NSD-RL iteration {self.iteration}: {err}") from None
-        else:  # no complete episode: no mean return (the auto activation rule skips it)
-            mean = None
+        # no complete episode: no mean return (the auto activation rule skips it)
+        mean = self._mean_return(d_i, est.reward_key, est.done_key, est.mask_key)
         record = self.schedule.begin_iteration(mean)
         record["episodes"] = n
         result = None
@@ -368,10 +320,6 @@ class NonStationarityDetector(TrainerHookBase):
             if key in record:
                 out[f"nsd_{key}"] = float(record[key])
         return out
-
-    def _current_lr(self) -> float | None:
-        current = getattr(self.adaptation, "current_lr", None)
-        return current() if callable(current) else None
 
     def _notify(self, i: int) -> None:
         for cb in self.on_detection:

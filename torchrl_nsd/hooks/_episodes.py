@@ -1,0 +1,93 @@
+"""What the change-detection hooks share: whole episodes of any collector batch, their mean
+return, one-time warnings and the binding of the adaptation to the trainer's optimizer.
+
+:class:`~torchrl_nsd.hooks.NonStationarityDetector` (NSD-RL) and
+:class:`~torchrl_nsd.hooks.StreamingChangeDetector` (Page–Hinkley, ADWIN) both derive from
+:class:`_EpisodeHook`.
+"""
+from __future__ import annotations
+
+import warnings
+
+from tensordict import TensorDictBase
+from torchrl.trainers import TrainerHookBase
+
+from .._trajectories import batch_mean_return
+from .._validation import check_bool, check_choice, check_positive_int
+from ..estimators import EpisodeAssembler
+
+__all__ = ["LAYOUTS"]
+
+LAYOUTS = ("auto", "rows")
+"""``"auto"``: any collector batch, whole episodes only; ``"rows"``: every row is one trajectory
+from ``t = 0`` (steps after its first done are ignored, a row without a done is a trajectory of
+horizon ``T``), the layout of :mod:`torchrl_nsd._trajectories`."""
+
+
+class _EpisodeHook(TrainerHookBase):
+    """Episode assembly, mean return, warn-once and adaptation binding of a detection hook.
+
+    A subclass calls :meth:`_init_episodes` in its constructor, sets ``adaptation`` and
+    ``iteration``, and names itself in its messages with :attr:`_label`.
+    """
+
+    _label = "NSD-RL"
+
+    def _init_episodes(self, *, keys, done_key, mask_key, layout, min_episodes, first_batch_starts_episodes) -> None:
+        self.layout = check_choice("layout", layout, LAYOUTS)
+        self.min_episodes = check_positive_int("min_episodes", min_episodes, minimum=2)
+        self.assembler = EpisodeAssembler(
+            keys=keys, done_key=done_key, mask_key=mask_key,
+            first_batch_starts_episodes=check_bool("first_batch_starts_episodes", first_batch_starts_episodes),
+        )
+        self._warned: set[str] = set()
+
+    def episodes(self, batch: TensorDictBase) -> TensorDictBase:
+        """``D_i``: the complete episodes of ``batch`` as an ``[n_episodes, T]`` TensorDict.
+
+        With ``layout="rows"``, or when each row of ``batch`` is one whole episode from ``t = 0``,
+        this is ``batch`` itself; otherwise the episodes the assembler completes with it (its
+        pending fragments advance: call it once per batch, as :meth:`step` does).
+        """
+        if self.layout == "rows":
+            if batch.batch_dims < 2:
+                raise ValueError(f"layout='rows' needs [n_traj, T] batches, got batch_size={list(batch.batch_size)}")
+            return batch
+        try:
+            episodes = self.assembler(batch)
+        except (KeyError, ValueError) as err:
+            raise ValueError(f"{self._label} iteration {self.iteration}: {err}") from None
+        return batch if self.assembler.rows_are_episodes else episodes
+
+    def _mean_return(self, episodes: TensorDictBase, reward_key, done_key, mask_key) -> float | None:
+        """The mean return of complete ``episodes`` (``None`` without any), NaN/inf refused."""
+        if not int(episodes.batch_size[0]):
+            return None
+        try:
+            return batch_mean_return(episodes, reward_key, done_key, mask_key)
+        except ValueError as err:
+            raise ValueError(f"{self._label} iteration {self.iteration}: {err}") from None
+
+    def _warn_once(self, what: str, message: str) -> None:
+        if what not in self._warned:
+            self._warned.add(what)
+            warnings.warn(message, UserWarning, stacklevel=3)
+
+    @property
+    def optimizer(self):
+        """The (first) optimizer the adaptation acts on, once bound."""
+        opts = getattr(self.adaptation, "optimizers", None)
+        return opts[0] if opts else None
+
+    def _current_lr(self) -> float | None:
+        current = getattr(self.adaptation, "current_lr", None)
+        return current() if callable(current) else None
+
+    def _register(self, trainer, name: str, params) -> None:
+        """Bind the adaptation to the trainer's optimizer if unbound; append at ``"pre_steps_log"``."""
+        if getattr(self.adaptation, "bound", True) is False:
+            if getattr(trainer, "optimizer", None) is None:
+                raise ValueError(f"the trainer has no optimizer: pass optimizer= to {type(self).__name__}")
+            self.adaptation.bind(trainer.optimizer, params)
+        trainer.register_op("pre_steps_log", self)
+        trainer.register_module(name, self)
