@@ -42,7 +42,7 @@ from .envs import (
 from .estimators import PerDecisionISEstimator
 from .objectives import GPOMDPLoss
 from .engines import NSDConfig, SeedBatchedRunner, attach_nsd, make_env, make_nsd_trainer, make_policy
-from .hooks import IterationRecorder, NonStationarityDetector, RNGStateHook
+from .hooks import IterationRecorder, NonStationarityDetector, RNGStateHook, StreamingChangeDetector
 
 __version__ = "0.1.0"
 
@@ -69,6 +69,7 @@ __all__ = [
     "Schedule",
     "Sinusoid",
     "Step",
+    "StreamingChangeDetector",
     "SumSchedule",
     "NSDConfig",
     "WindowedCUSUM",

@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["batch_mean_return", "first_episode_mask", "mean_return", "trajectory_returns", "valid_step_mask"]
+__all__ = ["batch_mean_return", "batch_returns", "first_episode_mask", "mean_return", "trajectory_returns", "valid_step_mask"]
 
 
 def _squeeze_trailing(x: torch.Tensor, batch_ndim: int) -> torch.Tensor:
@@ -93,13 +93,13 @@ def mean_return(reward: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return trajectory_returns(reward, mask).mean(-1)
 
 
-def batch_mean_return(
+def batch_returns(
     td: TensorDictBase,
     reward_key=("next", "reward"),
     done_key=("next", "done"),
     mask_key=("collector", "mask"),
-) -> float:
-    """:func:`mean_return` of an ``[N, T]`` batch over each row's first episode; raises on NaN/inf there."""
+) -> torch.Tensor:
+    """:func:`trajectory_returns` of an ``[N, T]`` batch over each row's first episode; raises on NaN/inf there."""
     mask = valid_step_mask(td, done_key, mask_key)
     reward = _squeeze_trailing(td.get(reward_key), td.batch_dims)
     if not bool(torch.isfinite(reward[mask]).all()):
@@ -107,4 +107,14 @@ def batch_mean_return(
             f"the batch's {reward_key!r} holds NaN or inf values in valid steps (a broken env?); "
             "NSD-RL needs finite rewards"
         )
-    return float(mean_return(reward, mask))
+    return trajectory_returns(reward, mask)
+
+
+def batch_mean_return(
+    td: TensorDictBase,
+    reward_key=("next", "reward"),
+    done_key=("next", "done"),
+    mask_key=("collector", "mask"),
+) -> float:
+    """:func:`mean_return` of an ``[N, T]`` batch over each row's first episode; raises on NaN/inf there."""
+    return float(batch_returns(td, reward_key, done_key, mask_key).mean(-1))

@@ -1,9 +1,10 @@
-"""TorchRL trainer hooks: NSD-RL's detector (Algorithm 1), the per-iteration recorder, the RNG checkpoint."""
+"""TorchRL trainer hooks: NSD-RL's detector (Algorithm 1), Page–Hinkley/ADWIN's, the per-iteration recorder, the RNG checkpoint."""
 from __future__ import annotations
 
 from .detector import NonStationarityDetector
 from .progress import IterationProgressBar
 from .recorder import IterationRecorder
 from .rng import RNGStateHook
+from .streaming import StreamingChangeDetector
 
-__all__ = ["IterationProgressBar", "IterationRecorder", "NonStationarityDetector", "RNGStateHook"]
+__all__ = ["IterationProgressBar", "IterationRecorder", "NonStationarityDetector", "RNGStateHook", "StreamingChangeDetector"]

@@ -12,7 +12,7 @@ import warnings
 from tensordict import TensorDictBase
 from torchrl.trainers import TrainerHookBase
 
-from .._trajectories import batch_mean_return
+from .._trajectories import batch_returns
 from .._validation import check_bool, check_choice, check_positive_int
 from ..estimators import EpisodeAssembler
 
@@ -59,14 +59,19 @@ class _EpisodeHook(TrainerHookBase):
             raise ValueError(f"{self._label} iteration {self.iteration}: {err}") from None
         return batch if self.assembler.rows_are_episodes else episodes
 
-    def _mean_return(self, episodes: TensorDictBase, reward_key, done_key, mask_key) -> float | None:
-        """The mean return of complete ``episodes`` (``None`` without any), NaN/inf refused."""
+    def _episode_returns(self, episodes: TensorDictBase, reward_key, done_key, mask_key):
+        """The returns of complete ``episodes`` (a 1-D tensor; ``None`` without any), NaN/inf refused."""
         if not int(episodes.batch_size[0]):
             return None
         try:
-            return batch_mean_return(episodes, reward_key, done_key, mask_key)
+            return batch_returns(episodes, reward_key, done_key, mask_key)
         except ValueError as err:
             raise ValueError(f"{self._label} iteration {self.iteration}: {err}") from None
+
+    def _mean_return(self, episodes: TensorDictBase, reward_key, done_key, mask_key) -> float | None:
+        """The mean return of complete ``episodes`` (``None`` without any), NaN/inf refused."""
+        returns = self._episode_returns(episodes, reward_key, done_key, mask_key)
+        return None if returns is None else float(returns.mean(-1))
 
     def _warn_once(self, what: str, message: str) -> None:
         if what not in self._warned:
