@@ -39,7 +39,7 @@ from typing import Any
 from .._validation import check_positive_int, check_positive_real
 from .streaming import ADWINDetector, PageHinkleyDetector, StreamingDetector
 
-__all__ = ["StreamingSchedule"]
+__all__ = ["STREAMING_DETECTORS", "StreamingSchedule"]
 
 logger = logging.getLogger(__name__)
 
@@ -211,5 +211,5 @@ class StreamingSchedule:
         self.armed_once = bool(state_dict["armed_once"])
 
 
-DETECTORS: dict[str, type[StreamingDetector]] = {"page_hinkley": PageHinkleyDetector, "adwin": ADWINDetector}
+STREAMING_DETECTORS: dict[str, type[StreamingDetector]] = {"page_hinkley": PageHinkleyDetector, "adwin": ADWINDetector}
 """The streaming detectors by name (``StreamingChangeDetector(detector="adwin")``)."""

@@ -30,7 +30,7 @@ from tensordict import TensorDictBase
 from .._validation import check_key
 from ..adaptation import OptimizerReset
 from ..detection.streaming import StreamingDetector
-from ..detection.streaming_schedule import DETECTORS, StreamingSchedule
+from ..detection.streaming_schedule import STREAMING_DETECTORS, StreamingSchedule
 from ._episodes import _EpisodeHook
 
 __all__ = ["StreamingChangeDetector"]
@@ -45,9 +45,11 @@ def _make_schedule(detector, params, target_arl0, value_scale, calibration_seed,
             raise ValueError("give either a StreamingDetector instance, or a detector name with "
                              "target_arl0=/params=, not both")
         return StreamingSchedule.like(detector, value_scale=value_scale, **kwargs)
-    if not isinstance(detector, str) or detector not in DETECTORS:
-        raise ValueError(f"detector must be one of {sorted(DETECTORS)} or a StreamingDetector instance, got {detector!r}")
-    cls, params = DETECTORS[detector], dict(params or {})
+    if not isinstance(detector, str) or detector not in STREAMING_DETECTORS:
+        raise ValueError(
+            f"detector must be one of {sorted(STREAMING_DETECTORS)} or a StreamingDetector instance, got {detector!r}"
+        )
+    cls, params = STREAMING_DETECTORS[detector], dict(params or {})
     if target_arl0 is not None:  # on the noise of the standardised stream: Gaussian, sd value_scale
         params = cls.from_arl0(target_arl0, noise_scale=value_scale, seed=calibration_seed, **params).params
         logger.info("%s calibrated to an ARL0 of %g iterations: %s", cls.__name__, target_arl0, params)
