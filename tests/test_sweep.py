@@ -68,6 +68,8 @@ class TestSpec:
 def _changed(name, value):
     if name == "env":
         return "mountain_car"
+    if name == "reference":
+        return "fixed"
     if isinstance(value, bool):
         return not value
     if isinstance(value, int):
@@ -88,7 +90,7 @@ class TestConfigHash:
 
     @pytest.mark.parametrize("name", [f.name for f in dataclasses.fields(NSDConfig) if f.name not in NON_RESULT_FIELDS])
     def test_changes_with_every_result_field(self, name):
-        base = NSDConfig()
+        base = NSDConfig(reference="fixed") if name == "reference_lag" else NSDConfig()  # a lag needs "fixed"
         other = dataclasses.replace(base, **{name: _changed(name, getattr(base, name))})
         assert config_hash(other) != config_hash(base)
 

@@ -18,6 +18,7 @@ __all__ = [
     "check_positive_tensor",
     "check_same_shape",
     "check_choice",
+    "check_reference",
     "check_bool",
     "check_seed",
     "check_key",
@@ -92,6 +93,19 @@ def check_choice(name: str, value, choices) -> str:
     if value not in choices:
         raise ValueError(f"{name} must be one of {sorted(map(repr, choices))}, got {value!r}")
     return value
+
+
+#: what NSD-RL compares a test iteration's batch with (:class:`~torchrl_nsd.detection.NSDSchedule`)
+REFERENCES = ("previous", "fixed")
+
+
+def check_reference(reference, lag) -> tuple[str, int]:
+    """``reference`` one of :data:`REFERENCES`; ``lag`` an integer ``>= 0``, other than 1 only for ``"fixed"``."""
+    reference = check_choice("reference", reference, REFERENCES)
+    lag = check_positive_int("reference_lag", lag, minimum=0)
+    if reference == "previous" and lag != 1:
+        raise ValueError(f"reference_lag only applies to reference='fixed', got reference_lag={lag!r}")
+    return reference, lag
 
 
 def check_bool(name: str, value) -> bool:

@@ -37,6 +37,24 @@ Examples:
     ['idle', 'store', 'store', 'test', 'test', 'idle', 'idle', 'idle']
     >>> s.detections, s.num_stored
     ([4], 0)
+
+    The fixed-reference variant (``reference="fixed"``, ī = 2, lag 1): the batch of ī − 1 is the
+    reference of every test until the alarm; the other store-half batches are not kept.
+
+    >>> f = NSDSchedule(window=2, threshold=2, activation=2, reference="fixed")
+    >>> roles = []
+    >>> for i in range(8):
+    ...     rec = f.begin_iteration(mean_return=-100.0)
+    ...     roles.append(rec["role"])
+    ...     if rec["role"] == "store":
+    ...         f.store(f"D_{i}")
+    ...     if rec["role"] == "test":
+    ...         assert f.reference() == "D_1"
+    ...     rec = f.end_iteration(rec, SimpleNamespace(reject=True, ess_new=50.0, ess_old=50.0) if rec["role"] == "test" else None)
+    >>> roles
+    ['idle', 'store', 'idle', 'idle', 'test', 'test', 'idle', 'idle']
+    >>> f.detections, f.num_stored
+    ([5], 0)
 """
 from __future__ import annotations
 
@@ -47,16 +65,19 @@ from typing import Any
 
 import torch
 
-from .._validation import check_positive_int, check_positive_real
+from .._validation import REFERENCES, check_positive_int, check_positive_real, check_reference
 from .cusum import WindowedCUSUM, threshold_for_arl0
 
-__all__ = ["NSDSchedule", "MIN_EFFECTIVE_SAMPLE_SIZE"]
+__all__ = ["NSDSchedule", "MIN_EFFECTIVE_SAMPLE_SIZE", "REFERENCES"]
 
 logger = logging.getLogger(__name__)
 
 MIN_EFFECTIVE_SAMPLE_SIZE = 2.0
 """A change test whose effective sample size is below this carries no information (see
 :meth:`NSDSchedule.end_iteration`)."""
+
+# REFERENCES: ``"previous"``, the stored ``D_{i−k}`` (the paper's NSD-RL); ``"fixed"``, one
+# reference batch per arming (NSDSchedule)
 
 
 class NSDSchedule:
@@ -77,6 +98,29 @@ class NSDSchedule:
         on_arm: callables ``f(iteration)`` run when the schedule arms (e.g. set the regime
             learning rate).
         on_alarm: callables ``f(iteration)`` run after an alarm (the adaptation, line 18).
+        reference: ``"previous"`` (default: NSD-RL, ``D_i`` against ``D_{i−k}``) or ``"fixed"``:
+            every test-half batch against **one** reference batch per arming (below).
+        reference_lag: with ``reference="fixed"``, the first reference is the batch of
+            ī − ``reference_lag`` (default 1: the last batch before arming, so a change at ī + 0
+            is seen; 0: the batch of ī). Only for ``"fixed"``.
+
+    The fixed reference. NSD-RL's pairs ``(D_{i−k}, D_i)`` are both post-change when a step
+    happens at ī + 0 (the first store iteration): it is never seen. With ``reference="fixed"``
+    the windows, CUSUM, alarm and re-arming are the same, but the roles mean:
+
+    * ``"store"`` only at the batches that become the reference: at the first arming, when
+      ``activation`` is an int and ī − lag ≥ 0, iteration ī − lag — *before* arming, while the
+      phase is still ``"warmup"`` (no ``on_arm`` has run yet); otherwise (``activation="auto"``,
+      ī − lag < 0, and after every alarm) the first store-half iteration of the arming;
+    * ``"idle"`` at the other store-half iterations (nothing to snapshot; the record says
+      ``half="store"``), and at a test-half iteration with no reference held (the engine did not
+      store it): nothing enters the CUSUM (``half="test"``);
+    * ``"test"`` at every test-half iteration while a reference is held: :meth:`reference`
+      returns it without removing it; an alarm drops it.
+
+    Its tests share one reference batch, so they are not independent and Eq. 27's ARL0 does not
+    hold for them; the reference must also stay comparable (π_μ's importance weights over
+    θ_ref → θ_i, fine at the regime learning rate).
 
     Degenerate tests: a test whose effective sample size (of either batch) is below
     :data:`MIN_EFFECTIVE_SAMPLE_SIZE` cannot tell a change from noise (the importance
@@ -97,8 +141,11 @@ class NSDSchedule:
         convergence_rtol: float = 0.05,
         on_arm: list[Callable[[int], Any]] | tuple = (),
         on_alarm: list[Callable[[int], Any]] | tuple = (),
+        reference: str = "previous",
+        reference_lag: int = 1,
     ) -> None:
         window = check_positive_int("window", window, minimum=2)
+        self.reference_mode, self.reference_lag = check_reference(reference, reference_lag)
         if threshold is not None and target_arl0 is not None:
             raise ValueError("give either threshold or target_arl0, not both")
         if target_arl0 is not None:
@@ -141,7 +188,7 @@ class NSDSchedule:
 
     @property
     def num_stored(self) -> int:
-        """How many batches the schedule holds (at most k; 0 after an alarm)."""
+        """How many batches the schedule holds (at most k, 1 with ``reference="fixed"``; 0 after an alarm)."""
         return len(self._stored)
 
     @property
@@ -159,7 +206,8 @@ class NSDSchedule:
 
     def _arm(self, i: int) -> None:
         self.cusum.activate(i)
-        self._stored.clear()
+        if self.reference_mode == "previous":  # a fixed reference may predate the arming
+            self._stored.clear()
         self.armed_once = True
         logger.info("NSD-RL armed at iteration %d", i)
         for cb in self.on_arm:
@@ -198,17 +246,39 @@ class NSDSchedule:
         if mean_return is not None:
             self.returns.append(mean_return)
         self._maybe_arm(i)
-        return {"iteration": i, "role": self.cusum.role(i), "mean_return": math.nan if mean_return is None else mean_return}
+        record = {"iteration": i, "role": self._role(i), "mean_return": math.nan if mean_return is None else mean_return}
+        if self.reference_mode == "fixed":
+            record["half"] = self.cusum.role(i)
+        return record
+
+    def _role(self, i: int) -> str:
+        half = self.cusum.role(i)
+        if self.reference_mode == "previous":
+            return half
+        if half == "idle":  # the pre-arming reference of ī − lag
+            pre = (not self.armed_once and isinstance(self.activation, int) and self.reference_lag > 0
+                   and i == self.activation - self.reference_lag and not self._stored)
+            return "store" if pre else "idle"
+        if half == "store":
+            return "idle" if self._stored else "store"
+        return "test" if self._stored else "idle"
 
     def store(self, payload: Any) -> None:
         """Line 6: keep ``payload`` (the batch and parameters of this iteration) for its test."""
         i = self.iteration
-        if self.cusum.role(i) != "store":
-            raise RuntimeError(f"iteration {i} is not a store iteration (role {self.cusum.role(i)!r})")
+        if (role := self._role(i)) != "store":
+            raise RuntimeError(f"iteration {i} is not a store iteration (role {role!r})")
         self._stored[i] = payload
 
     def reference(self) -> Any:
-        """Lines 9–10: the payload stored at ``i − k`` for the test at this iteration (removed)."""
+        """Lines 9–10: the payload stored at ``i − k`` for the test at this iteration (removed).
+
+        With ``reference="fixed"``: the arming's reference payload, kept for the next tests.
+        """
+        if self.reference_mode == "fixed":
+            if self._role(self.iteration) != "test":
+                raise RuntimeError(f"iteration {self.iteration} is not a test iteration with a reference")
+            return next(iter(self._stored.values()))
         ref = self.cusum.reference_iteration(self.iteration)
         if ref not in self._stored:
             raise RuntimeError(f"no stored batch for iteration {ref}")
@@ -267,7 +337,7 @@ class NSDSchedule:
     # -- checkpointing ---------------------------------------------------------------
     def state_dict(self, store_fn: Callable[[Any], Any] = lambda p: p) -> dict:
         """Plain state; ``store_fn`` turns each stored payload into something checkpointable."""
-        return {
+        state = {
             "iteration": self.iteration,
             "cusum": self.cusum.state_dict(),
             "detections": list(self.detections),
@@ -276,9 +346,18 @@ class NSDSchedule:
             "armed_once": self.armed_once,
             "stored": {int(k): store_fn(v) for k, v in self._stored.items()},
         }
+        if self.reference_mode == "fixed":  # absent for "previous": its checkpoints are as before
+            state["reference"] = {"mode": "fixed", "lag": self.reference_lag}
+        return state
 
     def load_state_dict(self, state_dict: dict, load_fn: Callable[[Any], Any] = lambda p: p) -> None:
         """Restore :meth:`state_dict`; ``load_fn`` rebuilds each stored payload."""
+        saved = state_dict.get("reference", {"mode": "previous", "lag": 1})
+        if (saved["mode"], int(saved["lag"])) != (self.reference_mode, self.reference_lag):
+            raise ValueError(
+                f"the state dict is of reference={saved['mode']!r}, reference_lag={saved['lag']!r}; this schedule "
+                f"has reference={self.reference_mode!r}, reference_lag={self.reference_lag!r}"
+            )
         self.iteration = int(state_dict["iteration"])
         self.cusum.load_state_dict(state_dict["cusum"])
         self.detections = [int(d) for d in state_dict["detections"]]

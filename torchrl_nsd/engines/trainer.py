@@ -25,6 +25,7 @@ from .._validation import (
     check_positive_int,
     check_positive_real,
     check_probability,
+    check_reference,
     check_seed,
 )
 from ..collectors import TensorRolloutCollector
@@ -64,6 +65,10 @@ class NSDConfig:
         threshold: CUSUM threshold K.
         num_resamples: bootstrap resamples B.
         rearm_after: iterations after an alarm before re-arming.
+        reference: ``"previous"`` (NSD-RL: ``D_i`` against ``D_{i−k}``) or ``"fixed"``: each
+            test-half batch against one reference batch per arming
+            (:class:`~torchrl_nsd.detection.NSDSchedule`).
+        reference_lag: the first fixed reference is the batch of ī − ``reference_lag``.
         lr: Adam's learning rate (Table 3: 0.005), restored on a detection.
         regime_lr: learning rate while the detector is armed (Section 6: 1e-5).
         baseline_regime_lr: also lower the baseline's learning rate at ``activation`` (the
@@ -102,6 +107,8 @@ class NSDConfig:
     threshold: int = 3
     num_resamples: int = 1000
     rearm_after: int = 50
+    reference: str = "previous"
+    reference_lag: int = 1
     lr: float = 0.005
     regime_lr: float = 1e-5
     baseline_regime_lr: bool = False
@@ -146,6 +153,7 @@ def _check_config_fields(cfg: NSDConfig) -> None:
     check_positive_int("threshold", cfg.threshold)
     check_positive_int("num_resamples", cfg.num_resamples)
     check_positive_int("rearm_after", cfg.rearm_after)
+    check_reference(cfg.reference, cfg.reference_lag)
     check_positive_int("checkpoint_every", cfg.checkpoint_every)
     check_seed("seed", cfg.seed)
     check_positive_int("drift_onset", cfg.drift_onset, minimum=0)
@@ -209,7 +217,8 @@ def schedule_kwargs(cfg: NSDConfig) -> dict:
 
     Both engines build Algorithm 1's schedule from this one mapping.
     """
-    return dict(window=cfg.window, threshold=cfg.threshold, activation=cfg.activation, rearm_after=cfg.rearm_after)
+    return dict(window=cfg.window, threshold=cfg.threshold, activation=cfg.activation, rearm_after=cfg.rearm_after,
+                reference=cfg.reference, reference_lag=cfg.reference_lag)
 
 
 def make_detector(policy, cfg: NSDConfig, optimizer: torch.optim.Optimizer | None = None) -> NonStationarityDetector:

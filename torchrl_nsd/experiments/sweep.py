@@ -65,6 +65,10 @@ ENGINES = ("batched", "trainer")
 # field added to NSDConfig later) enters the hash.
 NON_RESULT_FIELDS = frozenset({"progress_bar", "num_threads", "checkpoint_path", "checkpoint_every"})
 
+# NSDConfig fields added after results were stored, left out of the fingerprint at their default
+# (the runs stored before them had that value): the stored results keep their hash
+OMITTED_AT_DEFAULT = {"reference": "previous", "reference_lag": 1}
+
 def _normalise(value):
     """JSON-ready, with 20 and 20.0 (the same run) spelled the same way."""
     if isinstance(value, bool) or value is None or isinstance(value, str):
@@ -87,7 +91,8 @@ def config_fingerprint(cfg: NSDConfig, engine: str = "trainer") -> dict:
     from .. import __version__
 
     check_choice("engine", engine, set(ENGINES))
-    fields = {f.name: _normalise(getattr(cfg, f.name)) for f in dataclasses.fields(cfg) if f.name not in NON_RESULT_FIELDS}
+    fields = {f.name: _normalise(getattr(cfg, f.name)) for f in dataclasses.fields(cfg) if f.name not in NON_RESULT_FIELDS
+              and not (f.name in OMITTED_AT_DEFAULT and getattr(cfg, f.name) == OMITTED_AT_DEFAULT[f.name])}
     out = {"config": fields, "format_version": RESULT_FORMAT_VERSION, "torchrl_nsd": __version__}
     # entries added after the first stored results are omitted at their original value, so
     # that the results stored before them keep their hash

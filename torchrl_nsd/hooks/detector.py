@@ -128,6 +128,12 @@ class NonStationarityDetector(TrainerHookBase):
             :func:`~torchrl_nsd.detection.returns_change_test`) or a callable with
             :func:`~torchrl_nsd.detection.change_test`'s signature
             (:mod:`torchrl_nsd.detection.change_tests`). It draws from the detector's generator.
+        reference: ``"previous"`` (default: ``D_i`` against ``D_{i−k}``) or ``"fixed"``: each
+            test-half batch against one reference batch per arming, the batch of
+            ī − ``reference_lag`` at the first arming (it sees a change at ī + 0); see
+            :class:`~torchrl_nsd.detection.NSDSchedule`.
+        reference_lag: the first fixed reference is the batch of ī − ``reference_lag`` (only
+            with ``reference="fixed"``).
 
     Examples:
         A plain loop (no ``Trainer``): collect, :meth:`step`, update.
@@ -176,6 +182,8 @@ class NonStationarityDetector(TrainerHookBase):
         min_episodes: int = 2,
         first_batch_starts_episodes: bool = True,
         test="nsd_rl",
+        reference: str = "previous",
+        reference_lag: int = 1,
     ) -> None:
         if not hasattr(policy, "get_dist"):
             raise ValueError("policy must be a probabilistic actor exposing get_dist(), e.g. ProbabilisticActor")
@@ -203,7 +211,7 @@ class NonStationarityDetector(TrainerHookBase):
             window=window, threshold=threshold, target_arl0=target_arl0, alpha=alpha,
             activation=activation, rearm_after=rearm_after, convergence_window=convergence_window,
             convergence_rtol=convergence_rtol, on_arm=[adaptation.on_arm],
-            on_alarm=[adaptation.on_alarm, self._notify],
+            on_alarm=[adaptation.on_alarm, self._notify], reference=reference, reference_lag=reference_lag,
         )
         self.adaptation = adaptation
         if optimizer is not None:

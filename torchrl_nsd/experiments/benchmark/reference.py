@@ -49,6 +49,10 @@ FIXED_REFERENCE_SEED_OFFSET = 2 << 32
 class FixedReferenceObserver:
     """NSD-RL's test of each test-iteration batch against one fixed reference per arming.
 
+    The schedule (which batch is the reference, when it is tested, CUSUM, alarms, re-arming) is
+    :class:`~torchrl_nsd.detection.NSDSchedule` with ``reference="fixed"``: this observer only
+    runs its test beside NSD-RL, with generators of its own.
+
     Args:
         name: the detector's name in the results.
         lag: the first reference is the batch of ī − ``lag`` (default 1: the last batch before
@@ -56,8 +60,8 @@ class FixedReferenceObserver:
             barely moves: no importance-weight collapse, but blind to a change at ī + 0).
 
     Attributes:
-        schedules: one :class:`~torchrl_nsd.detection.NSDSchedule` per seed (roles, CUSUM,
-            alarms; no callbacks: it never adapts).
+        schedules: one :class:`~torchrl_nsd.detection.NSDSchedule` (``reference="fixed"``) per
+            seed (roles, the reference, CUSUM, alarms; no callbacks: it never adapts).
         reference_iterations: per seed, the iterations whose batch became the reference.
     """
 
@@ -73,41 +77,28 @@ class FixedReferenceObserver:
         if not cfg.detector:
             raise ValueError("FixedReferenceObserver needs NSDConfig(detector=True)")
         n = runner.num_seeds
-        self.activation = cfg.activation
-        self.schedules = [NSDSchedule(**schedule_kwargs(cfg)) for _ in range(n)]
+        kwargs = {**schedule_kwargs(cfg), "reference": "fixed", "reference_lag": self.lag}
+        self.schedules = [NSDSchedule(**kwargs) for _ in range(n)]
         self.generators = [torch.Generator().manual_seed(s + FIXED_REFERENCE_SEED_OFFSET) for s in runner.seeds[:n]]
-        self.refs: list = [None] * n
-        self._alarms_seen = [0] * n
         self.reference_iterations: list[list[int]] = [[] for _ in range(n)]
 
-    def _take(self, runner, batch: dict, j: int) -> None:
-        self.refs[j] = runner._payload(batch, batch["params"], j)
-        self.reference_iterations[j].append(runner.iteration)
-
     def on_iteration(self, runner, batch: dict) -> None:
-        i = runner.iteration
         records, testing = [], []
         for j, sched in enumerate(self.schedules):
-            if self.lag and i == self.activation - self.lag:  # a batch before arming: the first reference
-                self._take(runner, batch, j)
             rec = sched.begin_iteration(float(batch["returns"][j]))
-            if len(sched.detections) != self._alarms_seen[j]:  # alarmed since: a new reference at re-arming
-                self._alarms_seen[j], self.refs[j] = len(sched.detections), None
-            if rec["role"] == "store" and self.refs[j] is None:
-                self._take(runner, batch, j)
-            elif rec["role"] == "test" and self.refs[j] is not None:
+            if rec["role"] == "store":  # a batch that becomes the reference
+                sched.store(runner._payload(batch, batch["params"], j))
+                self.reference_iterations[j].append(runner.iteration)
+            elif rec["role"] == "test":
                 testing.append(j)
             records.append(rec)
         results = {}
         if testing:
-            res = runner._change_tests(batch, batch["params"], testing, refs=[self.refs[j] for j in testing],
+            res = runner._change_tests(batch, batch["params"], testing, refs=[self.schedules[j].reference() for j in testing],
                                        generators=[self.generators[j] for j in testing])
             results = dict(zip(testing, res))
         for j, (sched, rec) in enumerate(zip(self.schedules, records)):
-            if rec["role"] == "test" and j not in results:
-                sched.end_iteration(rec, skipped="no reference")
-            else:
-                sched.end_iteration(rec, results.get(j))
+            sched.end_iteration(rec, results.get(j))
 
     def alarms(self) -> list[list[int]]:
         """Per seed, the alarm iterations."""
