@@ -87,7 +87,7 @@ class TestRoles:
         s = NSDSchedule(window=2, threshold=2, activation="auto", rearm_after=4, convergence_window=2,
                         convergence_rtol=0.5, reference="fixed")
         out = drive(s, 10)
-        # converged once two returns are seen: armed at 1; alarm at 4; re-armed at 1 + ... (rearm_after // 2)
+        # converged once two returns are seen: armed at 1, alarm at 4, re-armed rearm_after // 2 = 2 later
         roles = [r for r, _ in out]
         assert roles[:5] == ["idle", "store", "idle", "test", "test"] and s.detections[0] == 4
         assert roles[6:] == ["store", "idle", "test", "test"] and out[8][1] == "D_6"

@@ -76,9 +76,6 @@ MIN_EFFECTIVE_SAMPLE_SIZE = 2.0
 """A change test whose effective sample size is below this carries no information (see
 :meth:`NSDSchedule.end_iteration`)."""
 
-# REFERENCES: ``"previous"``, the stored ``D_{i−k}`` (the paper's NSD-RL); ``"fixed"``, one
-# reference batch per arming (NSDSchedule)
-
 
 class NSDSchedule:
     """Algorithm 1's schedule: arming, windows, CUSUM, alarm, adaptation trigger, re-arming.
@@ -252,6 +249,7 @@ class NSDSchedule:
         return record
 
     def _role(self, i: int) -> str:
+        """What the engine does with batch ``i``: the CUSUM's half, or with ``"fixed"`` the rules above."""
         half = self.cusum.role(i)
         if self.reference_mode == "previous":
             return half
