@@ -71,10 +71,11 @@ def batch_noise_scale(batch: dict) -> torch.Tensor:
     return per_traj.std(-1) / math.sqrt(per_traj.shape[-1])
 
 
-def observer_schedules(runner) -> list[NSDSchedule]:
-    """One :class:`NSDSchedule` per seed with the runner's k, K, ī and re-arming, no callbacks,
-    at the runner's iteration (an observer bound to a forked run sees the iterations from there)."""
-    schedules = [NSDSchedule(**schedule_kwargs(runner.cfg)) for _ in range(runner.num_seeds)]
+def observer_schedules(runner, **overrides) -> list[NSDSchedule]:
+    """One :class:`NSDSchedule` per seed with the runner's k, K, ī and re-arming (and ``overrides``),
+    no callbacks, at the runner's iteration (an observer bound to a forked run sees the iterations
+    from there)."""
+    schedules = [NSDSchedule(**{**schedule_kwargs(runner.cfg), **overrides}) for _ in range(runner.num_seeds)]
     for sched in schedules:
         sched.iteration = runner.iteration
     return schedules
