@@ -111,3 +111,21 @@ def test_run_branched_equals_each_run_alone():
         assert [r.returns for r in results] == [r.returns for r in alone]
         assert [r.detections for r in results] == [r.detections for r in alone]
     assert any(r.detections for rs in got for r in rs)
+
+
+def test_sweep_trains_a_family_as_one_tree_with_the_unshared_results(tmp_path):
+    """The reproduction's Pendulum rows × both algorithms share prefixes; each run equals its run alone."""
+    from torchrl_nsd.experiments.sweep import SweepSpec, _tasks, run_sweep
+
+    spec = SweepSpec(scenarios=["pendulum-e0.2-c20-i300", "pendulum-e0.2-c10-i300", "pendulum-e0.2-c20-i200"],
+                     seeds=2, quick=True, overrides=dict(num_envs=4, horizon=5, num_resamples=30, iterations=100))
+    runs = spec.runs()
+    assert len(_tasks(runs, list(range(len(runs))), 50)) == 1  # one family, one task
+    outcome = run_sweep(spec, tmp_path, workers=0, progress=False)
+    assert outcome.executed == len(runs) == 12 and not outcome.errors
+    alone = {}
+    for run, result in zip(runs, outcome.results):
+        if run.seed == 0:
+            alone[run.scenario, run.algorithm] = SeedBatchedRunner(run.config, [0, 1]).run()
+        want = alone[run.scenario, run.algorithm][run.seed]
+        assert result.returns == want.returns and result.detections == want.detections, run.key

@@ -109,7 +109,7 @@ FORK_DRIFT_FIELDS = frozenset({"iterations", "drift", "drift_onset", "drift_slop
 
 FORK_DETECTION_FIELDS = frozenset({
     "detector", "activation", "window", "alpha", "threshold", "num_resamples", "rearm_after", "regime_lr",
-    "baseline_regime_lr",
+    "baseline_regime_lr", "reference", "reference_lag",
 })
 """What :meth:`SeedBatchedRunner.fork` may change before the activation ī: nothing of it has acted yet."""
 

@@ -269,14 +269,25 @@ def execute_runs(task: tuple[str, list[NSDConfig]]) -> list[dict]:
         return [execute_run(cfg) for cfg in configs]
     import torch
 
-    from ..engines.seed_batched import SeedBatchedRunner
+    from ..engines.branching import run_branched
 
     torch.set_num_threads(1)
-    shared = [_seedless(c) for c in configs]
-    if any(f != shared[0] for f in shared):
-        raise ValueError("a batched task must hold configurations that differ only in their seed")
-    cfg = dataclasses.replace(configs[0], progress_bar=False, num_threads=1)
-    return [asdict(r) for r in SeedBatchedRunner(cfg, [c.seed for c in configs]).run()]
+    # the distinct configurations and the seeds of each; those with the same seeds train as one
+    # tree (engines.branching: every prefix they share trained once, bitwise the unshared runs)
+    seeds_of: dict[str, list[int]] = {}
+    config_of: dict[str, NSDConfig] = {}
+    for c in configs:
+        key = _seedless(c)
+        seeds_of.setdefault(key, []).append(c.seed)
+        config_of.setdefault(key, dataclasses.replace(c, progress_bar=False, num_threads=1))
+    by_seeds: dict[tuple, list[str]] = {}
+    for key, seeds in seeds_of.items():
+        by_seeds.setdefault(tuple(seeds), []).append(key)
+    out: dict[tuple[str, int], dict] = {}
+    for seeds, keys in by_seeds.items():
+        for key, results in zip(keys, run_branched([config_of[k] for k in keys], list(seeds))):
+            out.update({(key, seed): asdict(r) for seed, r in zip(seeds, results)})
+    return [out[(_seedless(c), c.seed)] for c in configs]
 
 
 def _seedless(cfg: NSDConfig) -> str:
@@ -285,18 +296,34 @@ def _seedless(cfg: NSDConfig) -> str:
     return json.dumps(fp, sort_keys=True)
 
 
+def _family(cfg: NSDConfig) -> str:
+    """What configurations that can share a training prefix have in common (see :func:`execute_runs`)."""
+    from ..engines.seed_batched import FORK_DETECTION_FIELDS, FORK_DRIFT_FIELDS
+
+    fp = config_fingerprint(cfg)
+    for name in FORK_DRIFT_FIELDS | FORK_DETECTION_FIELDS | {"seed"}:
+        fp["config"].pop(name, None)
+    return json.dumps(fp, sort_keys=True)
+
+
 def _tasks(runs: list[SweepRun], todo: list[int], seeds_per_task: int) -> list[list[int]]:
-    """Indices of ``todo`` grouped into tasks: singletons, or seeds of one configuration."""
+    """Indices of ``todo`` grouped into tasks: singletons (trainer), or, for the batched engine,
+    every run of one family of configurations (:func:`_family`: they may share a training
+    prefix) whose seed is in one group of ``seeds_per_task`` seeds."""
     groups: dict[tuple, list[int]] = {}
     for i in todo:
         run = runs[i]
-        key = (i,) if run.engine == "trainer" else (run.engine, _seedless(run.config))
+        key = (i,) if run.engine == "trainer" else (run.engine, _family(run.config))
         groups.setdefault(key, []).append(i)
-    tasks = [g[s : s + seeds_per_task] for g in groups.values() for s in range(0, len(g), seeds_per_task)]
+    tasks = []
+    for group in groups.values():
+        seeds = sorted({runs[i].seed for i in group})
+        for s in range(0, len(seeds), seeds_per_task):
+            chunk = set(seeds[s : s + seeds_per_task])
+            tasks.append([i for i in group if runs[i].seed in chunk])
 
-    def cost(task):  # env steps of the task: longest first keeps every worker busy to the end
-        c = runs[task[0]].config
-        return c.iterations * c.horizon * c.num_envs * len(task)
+    def cost(task):  # env steps of the task (prefixes counted once per run): longest first keeps every worker busy
+        return sum(runs[i].config.iterations * runs[i].config.horizon * runs[i].config.num_envs for i in task)
 
     return sorted(tasks, key=cost, reverse=True)
 
