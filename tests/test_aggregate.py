@@ -100,4 +100,6 @@ class TestOutputs:
         for engine in ("trainer", "batched"):
             assert main(["reproduce", "--configs", "a", "--seeds", "1", "--workers", "0", "--out",
                          str(tmp_path / engine), "--no-progress", "--no-plots", "--engine", engine, "--set", *sets]) == 0
-        assert seen == ["trainer", "trainer", "batched", "batched"]
+        # trainer: one task per run; batched: NSD-RL and the baseline of one seed group share a
+        # prefix (until ī), one task trains both
+        assert seen == ["trainer", "trainer", "batched"]
