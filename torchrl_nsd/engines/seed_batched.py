@@ -74,32 +74,71 @@ __all__ = ["SeedBatchedRunner"]
 _TEST_CHUNK = 4  # testing seeds per change-test call (see SeedBatchedRunner._detect)
 
 
-def _stacked_forward(module: nn.Module, params: dict, x: torch.Tensor, prefix: str = ""):
-    """``module`` applied with stacked parameters ``params[name]`` of shape ``[S, ...]`` to ``x``.
+# activations whose in-place form autograd differentiates from the result alone (as the
+# out-of-place one), so they may overwrite a Linear's output (see _stacked_module)
+_IN_PLACE = {nn.Tanh: torch.Tensor.tanh_}
+
+
+def _stacked_module(module: nn.Module, params: dict, prefix: str = ""):
+    """``module`` with stacked parameters ``params[name]`` of shape ``[S, ...]``, as a function of ``x``.
 
     The same as ``vmap(functional_call(module, ...))``, which it falls back to, with a fast
     path for the layers of an MLP: ``nn.Linear`` as one ``baddbmm`` over the seeds (about
     twice as fast as vmap's batching rule on these shapes) and parameter-free modules
-    (activations) applied directly.
+    (activations) applied directly. Built once per set of parameters and applied many times
+    (the rollout applies it at every step): the weights' transposes and the biases' views
+    are made here, once, so a step runs (and its backward goes through) only the layers'
+    own operations.
     """
     if type(module) in (nn.Sequential, MLP):
+        single = next(iter(params.values())).shape[0] == 1
+        layers, previous = [], None
         for name, child in module.named_children():
-            x = _stacked_forward(child, params, x, f"{prefix}{name}.")
-        return x
+            layer = _stacked_module(child, params, f"{prefix}{name}.")
+            in_place = _IN_PLACE.get(type(child))
+            if in_place is not None and type(previous) is nn.Linear and not single and not (
+                child._forward_hooks or child._forward_pre_hooks
+            ):
+                # the activation in place on the Linear's fresh output: the same numbers without
+                # a new [S, M, width] tensor per layer and step (measured ~30% of the MLP's
+                # forward in the rollout, whose activations the backward keeps)
+                layer = in_place
+            layers.append(layer)
+            previous = child
+
+        def forward(x):
+            for layer in layers:
+                x = layer(x)
+            return x
+
+        return forward
     if type(module) is nn.Linear:
         w, b = params[f"{prefix}weight"], params.get(f"{prefix}bias")
-        flat = x.reshape(x.shape[0], -1, x.shape[-1])  # [S, M, in]
-        single = flat.shape[0] == 1
+        wt, bias, out_dim = w.transpose(1, 2), None if b is None else b.unsqueeze(1), w.shape[1]
+        single = w.shape[0] == 1
         if single:  # a batch of one takes another GEMM path with other roundings: pad to two
-            flat, w = flat.expand(2, -1, -1), w.expand(2, -1, -1)
-            b = None if b is None else b.expand(2, -1)
-        wt = w.transpose(1, 2)
-        out = torch.bmm(flat, wt) if b is None else torch.baddbmm(b.unsqueeze(1), flat, wt)
-        return out[:1].reshape(*x.shape[:-1], w.shape[1]) if single else out.reshape(*x.shape[:-1], w.shape[1])
+            wt = wt.expand(2, -1, -1)
+            bias = None if bias is None else bias.expand(2, -1, -1)
+
+        def linear(x):
+            flat = x if x.ndim == 3 else x.reshape(x.shape[0], -1, x.shape[-1])  # [S, M, in]
+            if single:
+                flat = flat.expand(2, -1, -1)
+            out = torch.bmm(flat, wt) if bias is None else torch.baddbmm(bias, flat, wt)
+            if single:
+                out = out[:1]
+            return out if x.ndim == 3 else out.reshape(*x.shape[:-1], out_dim)
+
+        return linear
     if next(module.parameters(recurse=True), None) is None and not list(module.buffers()):
-        return module(x)  # activation: elementwise, nothing per seed
+        return module  # activation: elementwise, nothing per seed
     own = {k[len(prefix):]: v for k, v in params.items() if k.startswith(prefix)}
-    return vmap(lambda p, y: functional_call(module, p, (y,)))(own, x)
+    return lambda x: vmap(lambda p, y: functional_call(module, p, (y,)))(own, x)
+
+
+def _stacked_forward(module: nn.Module, params: dict, x: torch.Tensor, prefix: str = ""):
+    """``module`` applied once with stacked parameters ``params[name]`` (``[S, ...]``) to ``x``."""
+    return _stacked_module(module, params, prefix)(x)
 
 
 class SeedBatchedRunner:
@@ -233,15 +272,24 @@ class SeedBatchedRunner:
         carrier = drift.perturb({"observation": base.observation(state), "state": state})
         act_dim = self.envs[0].full_action_spec[self.envs[0].action_key].shape[-1]
         eps = torch.stack([torch.randn((n, horizon, act_dim), generator=g) for g in self.noise])
-        # the scale is the same in every state: computed once per batch
-        scale = self._scale(params, (len(self.seeds), n, act_dim)) if self._state_independent_scale else None
+        if self._state_independent_scale:
+            # the scale is the same in every state: it and the action noise eps * scale are
+            # computed once per batch (elementwise, the numbers of a product per step), the
+            # noise step-major so that a step reads a contiguous slice
+            scale = self._scale(params, (len(self.seeds), n, act_dim))
+            with torch.no_grad():
+                noise = (eps * scale.unsqueeze(2)).movedim(2, 0).contiguous()  # [T, S, N, act_dim]
+            mlp = _stacked_module(self.net[0], params, "0.")
 
-        def act(t: int, values: dict) -> None:
-            if scale is None:
-                loc, step_scale = self._dist_params(params, values["observation"])
-            else:
-                loc, step_scale = _stacked_forward(self.net[0], params, values["observation"], "0."), scale
-            values.update(loc=loc, scale=step_scale, action=(loc + eps[:, :, t] * step_scale).detach())
+            def act(t: int, values: dict) -> None:
+                loc = mlp(values["observation"])
+                values.update(loc=loc, scale=scale, action=loc.detach() + noise[t])
+        else:
+            policy = _stacked_module(self.net, params)
+
+            def act(t: int, values: dict) -> None:
+                loc, step_scale = policy(values["observation"])
+                values.update(loc=loc, scale=step_scale, action=(loc + eps[:, :, t] * step_scale).detach())
 
         steps = {k: [] for k in ("observation", "action", "loc", "reward", "done")}
         # no auto-reset: a terminated trajectory keeps stepping and its later steps are masked
