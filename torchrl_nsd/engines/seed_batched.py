@@ -191,7 +191,10 @@ class SeedBatchedRunner:
                 policy = make_policy(env, c.hidden, c.init_scale)
                 self.envs.append(env)
                 self.policies.append(policy)
-                self.optimizers.append(torch.optim.Adam(policy.parameters(), lr=c.lr, betas=tuple(c.betas)))
+                # foreach: the per-tensor update of the default CPU path (the same numbers,
+                # checked bitwise) with the seed's tensors in one call per operation
+                self.optimizers.append(torch.optim.Adam(policy.parameters(), lr=c.lr, betas=tuple(c.betas),
+                                                        foreach=True))
                 g = torch.Generator()
                 g.set_state(torch.get_rng_state())  # the action noise continues the seed's stream
                 self.noise.append(g)
