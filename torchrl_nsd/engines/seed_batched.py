@@ -100,8 +100,8 @@ def _stacked_module(module: nn.Module, params: dict, prefix: str = ""):
                 child._forward_hooks or child._forward_pre_hooks
             ):
                 # the activation in place on the Linear's fresh output: the same numbers without
-                # a new [S, M, width] tensor per layer and step (measured ~30% of the MLP's
-                # forward in the rollout, whose activations the backward keeps)
+                # a new [S, M, width] tensor per layer and step (measured ~30% less time for the
+                # MLP forward of 200 steps at S = 50, whose activations the backward keeps)
                 layer = in_place
             layers.append(layer)
             previous = child
