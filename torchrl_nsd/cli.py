@@ -72,9 +72,10 @@ def _add_reproduce(sub):
     p.add_argument("--engine", choices=["batched", "trainer"], default="batched",
                    help="batched: the seeds of a configuration trained together (fast, default); "
                         "trainer: one TorchRL Trainer per run")
-    p.add_argument("--seeds-per-task", type=int, default=50,
-                   help="batched engine: seeds trained together by one worker (default 50: one task per "
-                        "configuration and algorithm at the paper's 50 seeds)")
+    p.add_argument("--seeds-per-task", type=int, default=25,
+                   help="batched engine: seeds trained together by one worker (default 25: each task trains "
+                        "every configuration of a task family (Pendulum, Mountain Car) on 25 seeds, sharing "
+                        "their common prefixes; four tasks at the paper's 50 seeds keep 2 workers balanced)")
     p.add_argument("--no-plots", action="store_true", help="skip Figure 1")
     p.add_argument("--no-progress", action="store_true")
 

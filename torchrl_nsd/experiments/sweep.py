@@ -152,8 +152,12 @@ class SweepSpec:
             ``{"num_resamples": 200}``); applied last.
         engine: ``"batched"`` (default: the seeds of a configuration trained together, see
             :data:`ENGINES`) or ``"trainer"`` (one TorchRL Trainer per run).
-        seeds_per_task: with the batched engine, seeds trained together by one worker
-            (results are written when the task ends; a seed's numbers do not depend on it).
+        seeds_per_task: with the batched engine, seeds trained together by one worker: a
+            task trains every configuration of a family on that many seeds, sharing their
+            prefixes (:mod:`torchrl_nsd.engines.branching`); results are written when the task
+            ends; a seed's numbers do not depend on it. Default 25: the reproduction's two
+            families (per seed, Pendulum 44.5 M env steps after sharing, 80 M without; Mountain
+            Car 27.5 M, 30 M without) in four tasks keep two workers busy.
 
     Examples:
         >>> spec = SweepSpec(scenarios=["pendulum-e0.2-c20-i300"], seeds=2, quick=True)
@@ -168,7 +172,7 @@ class SweepSpec:
     baseline_regime_lr: bool = False
     overrides: dict = field(default_factory=dict)
     engine: str = "batched"
-    seeds_per_task: int = 50
+    seeds_per_task: int = 25
 
     def __post_init__(self):
         check_choice("engine", self.engine, set(ENGINES))
