@@ -60,8 +60,9 @@ Examples:
 """
 from __future__ import annotations
 
+import functools
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -195,6 +196,16 @@ class EpisodeAssembler:
 
     def __call__(self, batch: TensorDictBase) -> TensorDictBase:
         """The episodes that complete in ``batch``, padded to ``[n_episodes, T_max]``."""
+        return self.advance(batch)()
+
+    def advance(self, batch: TensorDictBase) -> Callable[[], TensorDictBase]:
+        """Take in ``batch`` (the pending fragments, orphans and :attr:`rows_are_episodes` advance).
+
+        Returns a function of no argument that gathers the episodes completed in ``batch``
+        (what :meth:`__call__` returns). The gather copies every step of them: a caller that
+        uses ``batch`` itself when :attr:`rows_are_episodes` is True (the detection hooks)
+        skips that copy of the whole batch by not calling it.
+        """
         if not isinstance(batch, TensorDictBase) or batch.batch_dims < 1:
             raise ValueError("expected a TensorDict with a time dimension (batch_size [..., T])")
         rows, length, seg = self._read(batch)
@@ -233,7 +244,6 @@ class EpisodeAssembler:
         # every pending episode that its env did not continue is lost
         self.num_dropped += sum(size for _, size, _ in self._pending.values())
         source = data if self._pool is None else torch.cat([self._pool, data], 0)
-        out = self._gather(source, emitted)
         self._pool, self._pending, pos = None, {}, 0
         if pending:
             self._pool = source[torch.tensor([i for index, _ in pending.values() for i in index])]
@@ -243,7 +253,7 @@ class EpisodeAssembler:
         self._orphans = orphans
         self.batches_seen += 1
         self.rows_are_episodes = batch.batch_dims == 2 and rows > 0 and all(row_ok)
-        return out
+        return functools.partial(self._gather, source, emitted)
 
     def _gather(self, source: TensorDictBase, episodes: list[list[int]]) -> TensorDictBase:
         """The episodes (lists of indices into ``source``) as one zero-padded ``[n, T_max]`` batch."""

@@ -54,10 +54,11 @@ class _EpisodeHook(TrainerHookBase):
                 raise ValueError(f"layout='rows' needs [n_traj, T] batches, got batch_size={list(batch.batch_size)}")
             return batch
         try:
-            episodes = self.assembler(batch)
+            gather = self.assembler.advance(batch)
+            # rows that are whole episodes: the batch is D_i, no need for the assembler's copy of it
+            return batch if self.assembler.rows_are_episodes else gather()
         except (KeyError, ValueError) as err:
             raise ValueError(f"{self._label} iteration {self.iteration}: {err}") from None
-        return batch if self.assembler.rows_are_episodes else episodes
 
     def _episode_returns(self, episodes: TensorDictBase, reward_key, done_key, mask_key):
         """The returns of complete ``episodes`` (a 1-D tensor; ``None`` without any), NaN/inf refused."""
