@@ -122,6 +122,23 @@ class TestAlgorithm1:
         assert [r["role"] for r in det.history[4:8]] == ["idle", "idle", "idle", "store"]
         assert opt.param_groups[0]["lr"] == 1e-5
 
+    def test_the_users_batch_is_left_as_it_was(self, make_policy_small, make_batch, detector):
+        """A test evaluates both policies on D_i; the batch's own loc/scale (the behaviour's, which
+        e.g. KL-penalised PPO reads) and every other entry stay as collected."""
+        policy = make_policy_small()
+        det, _ = detector(policy, activation=0)
+        for i in range(3):
+            det(make_batch(policy, i, n=N, t=T))
+        with torch.no_grad():
+            for p in policy.parameters():  # the current policy is not the one that stored D_{i-k}
+                p.add_(0.1)
+        new = make_batch(policy, 3, n=N, t=T)
+        before = new.clone()
+        det(new)
+        assert det.history[-1]["role"] == "test" and "loc" in before.keys()
+        assert set(new.keys(True)) == set(before.keys(True))
+        assert all(torch.equal(new[k], before[k]) for k in before.keys(True, True))
+
     def test_stationary_batches_do_not_alarm(self, make_policy_small, batch, detector):
         policy = make_policy_small()
         det, _ = detector(policy, activation=0, threshold=3, alpha=0.05)

@@ -53,8 +53,12 @@ class ChangeTestResult:
 
 
 def _evaluate(policy, params, td: TensorDictBase):
+    # on a selection of the policy's inputs: get_dist writes the distribution's parameters
+    # (loc, scale, logits) into the TensorDict it is given, and ``td`` may be the user's batch,
+    # whose stored parameters a later loss (e.g. KL-penalised PPO) reads
+    inputs = td.select(*policy.in_keys, strict=False)
     with torch.no_grad(), params.to_module(policy):
-        return policy_distribution_params(policy.get_dist(td))
+        return policy_distribution_params(policy.get_dist(inputs))
 
 
 def _gaussian_log_density(loc, scale, action) -> torch.Tensor:
