@@ -166,3 +166,16 @@ def test_stationary_false_alarms_match_windowed_cusum_theory():
         expected = theory * len(alarms) * cfg.iterations / 1000
         # alarm counts per run are nearly Poisson (renewal, cycle ≈ 110 iterations): 3-sigma band
         assert abs(count - expected) <= 3 * math.sqrt(expected) + 1, (count, expected)
+
+
+def test_delay_figure_from_the_committed_csv(tmp_path):
+    """The figure is drawn from rows read back from results.csv (strings), and a stationary
+    scenario (change 0) has no delay to draw."""
+    from pathlib import Path
+
+    from torchrl_nsd.experiments.benchmark.report import plot_delays, read_csv
+
+    rows = read_csv(Path(__file__).resolve().parent.parent / "docs" / "benchmark" / "results.csv")
+    path = plot_delays(rows, tmp_path / "delay.png")
+    assert path is not None and path.stat().st_size > 10_000
+    assert plot_delays([r for r in rows if r["scenario"] == "pendulum-stationary"], tmp_path / "none.png") is None

@@ -152,36 +152,48 @@ def write_markdown(rows: list[dict], path: str | Path, *, header: str = "", read
     return path
 
 
-def plot_delays(rows: list[dict], path: str | Path) -> Path | None:
-    """Mean detection delay (± sd) per scenario and change, one bar per detector (arm ``none``)."""
+def _number(row: dict | None, key: str) -> float:
+    """``row[key]`` as a float for a bar (a row as computed or as read back from the CSV); 0 when absent."""
+    value = row.get(key, "") if row else ""
+    value = math.nan if value in ("", None) else float(value)
+    return 0.0 if math.isnan(value) else value
+
+
+def plot_delays(rows: list[dict], path: str | Path, per_row: int = 12) -> Path | None:
+    """Per scenario and change (arm ``none``), one bar per detector: the mean detection delay (± sd)
+    and, below it, the fraction of runs that missed the change; ``per_row`` changes per row of panels."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    sel = [r for r in rows if r["adaptation"] == "none" and r["change"]]
+    sel = [r for r in rows if r["adaptation"] == "none" and _number(r, "change")]  # change 0: stationary
     if not sel:
         return None
     groups = list(dict.fromkeys((r["scenario"], r["change"]) for r in sel))
-    fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(groups)), 4))
+    chunks = [groups[i : i + per_row] for i in range(0, len(groups), per_row)]
+    fig, axes = plt.subplots(2 * len(chunks), 1, figsize=(max(6, 1.1 * min(len(groups), per_row)), 5 * len(chunks)),
+                             squeeze=False, gridspec_kw={"height_ratios": [3, 1] * len(chunks)})
     width = 0.8 / len(DETECTORS)
-    for d, det in enumerate(DETECTORS):
-        means, sds, miss = [], [], []
-        for g in groups:
-            row = next((r for r in sel if (r["scenario"], r["change"]) == g and r["detector"] == det), None)
-            means.append(row["delay_mean"] if row else math.nan)
-            sds.append(row["delay_sd"] if row and not math.isnan(row["delay_sd"]) else 0.0)
-            miss.append(row["fnr"] if row else math.nan)
-        xs = [i + (d - (len(DETECTORS) - 1) / 2) * width for i in range(len(groups))]
-        ax.bar(xs, [0 if math.isnan(m) else m for m in means], width, yerr=sds, label=det, capsize=2)
-        for x, m, f in zip(xs, means, miss):
-            if not math.isnan(f) and f > 0:
-                ax.text(x, (0 if math.isnan(m) else m) + 0.5, f"{f:.0%}", ha="center", va="bottom", fontsize=6, rotation=90)
-    ax.set_xticks(range(len(groups)))
-    ax.set_xticklabels([f"{s.replace('pendulum-', 'p-').replace('mountain_car-', 'mc-')}\n#{c}" for s, c in groups], fontsize=7)
-    ax.set_ylabel("detection delay (iterations)")
-    ax.set_title("Detection delay, arm 'none' (labels: fraction missed)")
-    ax.legend(fontsize=7)
+    for c, chunk in enumerate(chunks):
+        delay_ax, miss_ax = axes[2 * c, 0], axes[2 * c + 1, 0]
+        for d, det in enumerate(DETECTORS):
+            found = [next((r for r in sel if (r["scenario"], r["change"]) == g and r["detector"] == det), None) for g in chunk]
+            means, sds, miss = ([_number(r, key) for r in found] for key in ("delay_mean", "delay_sd", "fnr"))
+            xs = [i + (d - (len(DETECTORS) - 1) / 2) * width for i in range(len(chunk))]
+            delay_ax.bar(xs, means, width, yerr=sds, label=det, capsize=2, color=f"C{d}")
+            miss_ax.bar(xs, miss, width, color=f"C{d}")
+        labels = [f"{s.replace('pendulum-', 'p-').replace('mountain_car-', 'mc-')}\n#{n}" for s, n in chunk]
+        delay_ax.set_xticks(range(len(chunk)), [""] * len(chunk))
+        miss_ax.set_xticks(range(len(chunk)), labels, fontsize=7)
+        for ax in (delay_ax, miss_ax):  # every row of panels on the same scale of groups
+            ax.set_xlim(-0.5, min(len(groups), per_row) - 0.5)
+        delay_ax.set_ylabel("delay (iterations)")
+        miss_ax.set_ylabel("missed")
+        miss_ax.set_ylim(0, 1)
+    axes[0, 0].set_title("Detection delay (mean ± sd over detecting runs) and fraction of runs missed, arm 'none'")
+    axes[0, 0].legend(fontsize=7, ncol=len(DETECTORS))
+    fig.tight_layout()
     fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
     return Path(path)
