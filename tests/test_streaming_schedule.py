@@ -68,21 +68,15 @@ def _observers(cls):
             cls(ADWINDetector, ADWIN_SENSITIVE, name="adwin")]
 
 
-@pytest.mark.parametrize("activation, expected", [
-    (6, {"ph": [[9, 17, 32], [12, 29], [18, 29, 38]],
-         "ph2": [[8, 16, 24, 31, 39], [8, 15, 22, 31, 38], [7, 14, 21, 28, 35]],
-         "adwin": [[15, 36], [12], [21]]}),
-    (0, {"ph": [[3, 13, 27, 35], [8, 32], [5, 21, 34]],
-         "ph2": [[1, 8, 16, 24, 31], [1, 9, 16, 26, 34], [4, 14, 21, 28, 35]]}),
-])
-def test_observer_alarms_identical_to_its_former_code(activation, expected):
+@pytest.mark.parametrize("activation", [6, 0])
+def test_observer_alarms_identical_to_its_former_code(activation):
+    # the oracle is the former code run on the same batches (no hard-coded alarm lists: the
+    # batches themselves depend on the CPU's roundings, see tests/test_reproduction_bitwise.py)
     old, new = _observers(_OldStreamingObserver), _observers(StreamingObserver)
     SeedBatchedRunner(_cfg(activation=activation), SEEDS, observers=old + new).run()
     for o, n in zip(old, new):
         assert n.alarms() == o.alarms(), n.name
         assert n.values == o.values
-        if n.name in expected:
-            assert n.alarms() == expected[n.name], n.name
         assert sum(len(a) for a in n.alarms()) >= 2  # re-arming is exercised
     assert all(len(a) >= 2 for a in new[1].alarms())
 
