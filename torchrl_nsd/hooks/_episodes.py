@@ -28,10 +28,29 @@ class _EpisodeHook(TrainerHookBase):
     """Episode assembly, mean return, warn-once and adaptation binding of a detection hook.
 
     A subclass calls :meth:`_init_episodes` in its constructor, sets ``adaptation`` and
-    ``iteration``, and names itself in its messages with :attr:`_label`.
+    ``schedule`` (an :class:`~torchrl_nsd.detection.NSDSchedule` or
+    :class:`~torchrl_nsd.detection.StreamingSchedule`, whose iteration, detections, history and
+    activation it shows), and names itself in its messages with :attr:`_label`.
     """
 
     _label = "NSD-RL"
+
+    # -- views of the schedule -------------------------------------------------------
+    @property
+    def iteration(self) -> int:
+        return self.schedule.iteration
+
+    @property
+    def detections(self) -> list[int]:
+        return self.schedule.detections
+
+    @property
+    def history(self) -> list[dict]:
+        return self.schedule.history
+
+    @property
+    def activation(self):
+        return self.schedule.activation
 
     def _init_episodes(self, *, keys, done_key, mask_key, layout, min_episodes, first_batch_starts_episodes) -> None:
         self.layout = check_choice("layout", layout, LAYOUTS)

@@ -236,21 +236,6 @@ class NonStationarityDetector(_EpisodeHook):
     def cusum(self):
         return self.schedule.cusum
 
-    @property
-    def iteration(self) -> int:
-        return self.schedule.iteration
-
-    @property
-    def detections(self) -> list[int]:
-        return self.schedule.detections
-
-    @property
-    def history(self) -> list[dict]:
-        return self.schedule.history
-
-    @property
-    def activation(self):
-        return self.schedule.activation
 
     def register(self, trainer, name: str = "nsd_detector") -> None:
         """Append the hook to ``trainer`` (stage ``"pre_steps_log"``) and checkpoint its state."""

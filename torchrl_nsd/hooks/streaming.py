@@ -160,23 +160,7 @@ class StreamingChangeDetector(_EpisodeHook):
             layout=layout, min_episodes=min_episodes, first_batch_starts_episodes=first_batch_starts_episodes,
         )
 
-    # -- views of the schedule -------------------------------------------------------
-    @property
-    def iteration(self) -> int:
-        return self.schedule.iteration
-
-    @property
-    def detections(self) -> list[int]:
-        return self.schedule.detections
-
-    @property
-    def history(self) -> list[dict]:
-        return self.schedule.history
-
-    @property
-    def activation(self) -> int:
-        return self.schedule.activation
-
+    # -- views of the schedule (iteration, detections, history, activation: the base's) --
     @property
     def params(self) -> dict:
         """The parameters of the streaming detector (calibrated ones with ``target_arl0``)."""
