@@ -139,3 +139,15 @@ def check_key(name: str, value):
     if not leaves_ok(value):
         raise ValueError(f"{name} must be a non-empty string or a tuple of them, got {value!r}")
     return unravel_key(value)
+
+
+def check_device(device) -> torch.device:
+    """``device`` must name a torch device that exists on this machine."""
+    if device is None:
+        return torch.device("cpu")
+    try:
+        device = torch.device(device)
+        torch.empty(0, device=device)
+    except (RuntimeError, TypeError, AssertionError) as err:  # unknown name / not compiled in
+        raise ValueError(f"device must be an available torch device, got {device!r}: {err}") from None
+    return device

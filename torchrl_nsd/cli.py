@@ -76,6 +76,10 @@ def _add_reproduce(sub):
                    help="batched engine: seeds trained together by one worker (default 25: each task trains "
                         "every configuration of a task family (Pendulum, Mountain Car) on 25 seeds, sharing "
                         "their common prefixes; four tasks at the paper's 50 seeds keep 2 workers balanced)")
+    p.add_argument("--device", default=None,
+                   help="batched engine: the torch device the seeds train on, e.g. cuda (default: the CPU); "
+                        "the random streams stay on the CPU, so a seed draws the same numbers on every device. "
+                        "On one GPU, use few workers (e.g. --workers 1 --seeds-per-task 50)")
     p.add_argument("--no-plots", action="store_true", help="skip Figure 1")
     p.add_argument("--no-progress", action="store_true")
 
@@ -145,7 +149,7 @@ def _reproduce(args) -> int:
                      overrides=dict(args.set), engine=args.engine, seeds_per_task=args.seeds_per_task)
     out = args.out or ("runs/reproduce-quick" if args.quick else "runs/reproduce")
     rep = reproduce(spec, out, workers=args.workers, backend=args.backend, address=args.address,
-                    progress=not args.no_progress, plots=not args.no_plots)
+                    progress=not args.no_progress, plots=not args.no_plots, device=args.device)
     o = rep.outcome
     print()
     print(rep.table4_markdown)

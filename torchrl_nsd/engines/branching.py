@@ -50,7 +50,7 @@ def branch_point(a: NSDConfig, b: NSDConfig) -> int:
     point = min(a.iterations, b.iterations)
     if changed & FORK_DETECTION_FIELDS:
         point = min(point, int(_activation(a)), int(_activation(b)))
-    t = torch.arange(point)
+    t = torch.arange(point, device="cpu")  # the drift schedules live on the CPU
     differs = (drift_schedule(a)(t) != drift_schedule(b)(t)).nonzero()
     return int(differs[0, 0]) if len(differs) else point
 
@@ -67,7 +67,8 @@ def _groups(configs: Sequence[NSDConfig], idx: list[int], point: int) -> list[li
     return groups
 
 
-def run_branched(configs: Sequence[NSDConfig], seeds: Sequence[int], *, progress: bool = False) -> list[list[RunResult]]:
+def run_branched(configs: Sequence[NSDConfig], seeds: Sequence[int], *, progress: bool = False,
+                 device: torch.device | str | None = None) -> list[list[RunResult]]:
     """Train every configuration of ``configs`` on ``seeds`` with each shared prefix trained once.
 
     Args:
@@ -75,6 +76,7 @@ def run_branched(configs: Sequence[NSDConfig], seeds: Sequence[int], *, progress
             :class:`~torchrl_nsd.engines.SeedBatchedRunner` ignores it).
         seeds: the seeds every configuration trains.
         progress: a tqdm bar over the seed-batched iterations trained.
+        device: where the runners train (:class:`~torchrl_nsd.engines.SeedBatchedRunner`'s ``device``).
 
     Returns:
         Per configuration, one :class:`~torchrl_nsd.engines.RunResult` per seed, as
@@ -107,6 +109,6 @@ def run_branched(configs: Sequence[NSDConfig], seeds: Sequence[int], *, progress
             grow(runner.fork(configs[group[0]]), group)
 
     for family in _groups(configs, list(range(len(configs))), 0):  # those that share nothing apart
-        grow(SeedBatchedRunner(configs[family[0]], seeds), family)
+        grow(SeedBatchedRunner(configs[family[0]], seeds, device=device), family)
     bar.close()
     return results

@@ -60,7 +60,7 @@ from torchrl.modules import MLP, IndependentNormal
 
 from .._trajectories import first_episode_mask
 from .._trajectories import mean_return
-from .._validation import check_seed
+from .._validation import check_device, check_seed
 from ..adaptation import OptimizerReset
 from ..collectors._policy import _PolicyPlan
 from ..collectors.rollout import BatchDrift, rollout_steps, split_env
@@ -176,6 +176,12 @@ class SeedBatchedRunner:
             number of the run bitwise unchanged (it must not draw from the runner's
             generators); the benchmark's detectors
             (:mod:`torchrl_nsd.experiments.benchmark`) are observers.
+        device: where the seeds' parameters, batches, rollout, G(PO)MDP step and change tests
+            run (default: the CPU; ``"cuda"`` where one is available). Every random stream
+            stays on the CPU (the parameters' initialisation, the env's initial states, the
+            action noise, the bootstrap), its draws moved to ``device``: a seed draws the same
+            numbers on every device, and its results differ from the CPU's only by the
+            device's roundings.
 
     Raises:
         ValueError: no seeds, duplicate seeds, a checkpoint path or extra hooks (the
@@ -183,7 +189,8 @@ class SeedBatchedRunner:
             Gaussian.
     """
 
-    def __init__(self, cfg: NSDConfig, seeds: Sequence[int], *, progress: bool = False, observers: Sequence = ()):
+    def __init__(self, cfg: NSDConfig, seeds: Sequence[int], *, progress: bool = False, observers: Sequence = (),
+                 device: torch.device | str | None = None):
         if not isinstance(cfg, NSDConfig):
             raise ValueError(f"cfg must be a NSDConfig, got {type(cfg).__name__}")
         seeds = [check_seed("seed", s) for s in seeds]
@@ -199,20 +206,23 @@ class SeedBatchedRunner:
         if len(seeds) == 1:
             seeds = seeds * 2
         self.cfg, self.seeds, self.progress = cfg, seeds, bool(progress)
+        self.device = check_device(device)
         self.configs = [dataclasses.replace(cfg, seed=s, progress_bar=False) for s in seeds]
         self.envs, self.policies, self.optimizers, self.noise = [], [], [], []
         with torch.random.fork_rng(devices=[]):  # the caller's global RNG is left as it was
             for c in self.configs:  # the construction order of make_nsd_trainer, seed by seed
                 torch.manual_seed(c.seed)
                 env = make_env(c)
-                policy = make_policy(env, c.hidden, c.init_scale)
+                # initialised on the CPU from the seed's stream, then moved: a seed starts from the
+                # same parameters on every device
+                policy = make_policy(env, c.hidden, c.init_scale).to(self.device)
                 self.envs.append(env)
                 self.policies.append(policy)
                 # foreach: the per-tensor update of the default CPU path (the same numbers,
                 # checked bitwise) with the seed's tensors in one call per operation
                 self.optimizers.append(torch.optim.Adam(policy.parameters(), lr=c.lr, betas=tuple(c.betas),
                                                         foreach=True))
-                g = torch.Generator()
+                g = torch.Generator()  # on the CPU, whatever the device: the same streams everywhere
                 g.set_state(torch.get_rng_state())  # the action noise continues the seed's stream
                 self.noise.append(g)
         self.base, drifts = split_env(self.envs[0])
@@ -323,7 +333,7 @@ class SeedBatchedRunner:
                              f"change the detection ({sorted(changed & FORK_DETECTION_FIELDS)}) only before it")
         if cfg.iterations < self.iteration:
             raise ValueError(f"the runner is at iteration {self.iteration}, past the fork's {cfg.iterations} iterations")
-        past = torch.arange(self.iteration)
+        past = torch.arange(self.iteration, device="cpu")  # the drift schedules' clock lives on the CPU
         if not torch.equal(drift_schedule(cfg)(past), drift_schedule(self.cfg)(past)):
             raise ValueError(f"the fork's drift differs from the runner's before iteration {self.iteration}")
         own, self.observers = self.observers, []
@@ -355,7 +365,7 @@ class SeedBatchedRunner:
 
     def _scale(self, params: dict, shape: torch.Size) -> torch.Tensor:
         """The state-independent scale of every seed, expanded to ``shape`` (``[S, ..., d]``)."""
-        probe = torch.zeros((shape[0], 1, shape[-1]), dtype=next(self.net[1].parameters()).dtype)
+        probe = torch.zeros((shape[0], 1, shape[-1]), dtype=next(self.net[1].parameters()).dtype, device=self.device)
         scale = _stacked_forward(self.net[1], params, probe, "1.")[1]  # [S, 1, d]
         return scale.reshape(shape[0], *(1,) * (len(shape) - 2), shape[-1]).expand(shape)
 
@@ -367,10 +377,12 @@ class SeedBatchedRunner:
             t.set_clock(self.iteration)
         drift = BatchDrift(self.drift)
         n, horizon = cfg.num_envs, cfg.horizon
-        state = torch.stack([env.base_env.initial_state(n) for env in self.envs])  # [S, N, d]
+        # the random draws on the CPU (each seed's own generators), moved to the device
+        state = torch.stack([env.base_env.initial_state(n) for env in self.envs]).to(self.device)  # [S, N, d]
         carrier = drift.perturb({"observation": base.observation(state), "state": state})
         act_dim = self.envs[0].full_action_spec[self.envs[0].action_key].shape[-1]
-        eps = torch.stack([torch.randn((n, horizon, act_dim), generator=g) for g in self.noise])
+        eps = torch.stack([torch.randn((n, horizon, act_dim), generator=g, device=g.device)
+                           for g in self.noise]).to(self.device)
         if self._state_independent_scale:
             # the scale is the same in every state: it and the action noise eps * scale are
             # computed once per batch (elementwise, the numbers of a product per step), the
@@ -409,20 +421,20 @@ class SeedBatchedRunner:
     def _as_tensordict(self, b: dict, seeds_idx: list[int]) -> TensorDict:
         est = self.estimator
         q, (n, horizon) = len(seeds_idx), b["reward"].shape[-2:]
-        idx = torch.as_tensor(seeds_idx)
-        td = TensorDict(batch_size=[q, n, horizon])
+        idx = torch.as_tensor(seeds_idx, device=self.device)
+        td = TensorDict(batch_size=[q, n, horizon], device=self.device)
         td.set("action", b["action"][idx])
         td.set(est.behaviour_log_prob_key, b["log_prob"][idx])
         td.set(est.reward_key, b["reward"][idx].unsqueeze(-1))
         td.set(est.done_key, b["done"][idx].unsqueeze(-1))
         return td
 
-    def _detect(self, batch: dict, params: dict, returns: torch.Tensor) -> None:
+    def _detect(self, batch: dict, params: dict, returns: Sequence[float]) -> None:
         records, testing = {}, []
         for j, sched in enumerate(self.schedules):
             if sched is None:
                 continue
-            records[j] = sched.begin_iteration(float(returns[j]))
+            records[j] = sched.begin_iteration(returns[j])
             role = records[j]["role"]
             if role == "store":  # line 6: the schedule keeps seed j's batch and parameters
                 sched.store(self._payload(batch, params, j))
@@ -457,7 +469,7 @@ class SeedBatchedRunner:
             refs = [self.schedules[j].reference() for j in testing]
         old = {k: torch.cat([r[0][k] for r in refs]) for k in refs[0][0]}
         old_params = {k: torch.cat([r[1][k] for r in refs]) for k in refs[0][1]}
-        idx = torch.as_tensor(testing)
+        idx = torch.as_tensor(testing, device=self.device)
         new_params = {k: v[idx].detach() for k, v in params.items()}
         with torch.no_grad():
             on_new = ((batch["loc"][idx], batch["scale"][idx]), self._dist_params(old_params, batch["observation"][idx]))
@@ -502,8 +514,8 @@ class SeedBatchedRunner:
     def step(self) -> None:
         """One learning iteration of every seed: collect, detect, observe, update (Algorithm 1)."""
         batch = self.collect()
-        returns = batch["returns"]
-        for j, r in enumerate(returns.tolist()):
+        returns = batch["returns"].tolist()  # one read of the device
+        for j, r in enumerate(returns):
             self.returns[j].append(r)
         self._detect(batch, batch["params"], returns)  # may reset a seed's Adam, set its lr
         for obs in self.observers:  # after detection, before the update (see __init__)

@@ -51,7 +51,7 @@ class EnvParameterDrift:
 
     def value(self, base: float, clock: int) -> float:
         """The attribute's value at ``clock``."""
-        return float(base + float(self.schedule(torch.tensor([int(clock)]))[0]))
+        return float(base + float(self.schedule(torch.tensor([int(clock)], device="cpu"))[0]))
 
     def set_clock(self, env, clock: int) -> None:
         """Set ``env``'s attribute to its value at ``clock``."""

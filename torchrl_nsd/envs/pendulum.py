@@ -35,7 +35,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from torchrl_nsd._validation import check_positive_int, check_seed
+from torchrl_nsd._validation import check_device, check_positive_int, check_seed
 
 __all__ = ["VectorControlEnv", "VectorPendulumEnv", "angle_normalize"]
 
@@ -53,18 +53,6 @@ def angle_normalize(x: torch.Tensor) -> torch.Tensor:
         -1.5708
     """
     return (x + math.pi) % (2 * math.pi) - math.pi
-
-
-def _check_device(device) -> torch.device:
-    """``device`` must name a torch device that exists on this machine."""
-    if device is None:
-        return torch.device("cpu")
-    try:
-        device = torch.device(device)
-        torch.empty(0, device=device)
-    except (RuntimeError, TypeError, AssertionError) as err:  # unknown name / not compiled in
-        raise ValueError(f"device must be an available torch device, got {device!r}: {err}") from None
-    return device
 
 
 class VectorControlEnv(EnvBase):
@@ -126,7 +114,7 @@ class VectorControlEnv(EnvBase):
             raise ValueError(f"max_steps must be at most 2**62 (an int64 step count), got {max_steps!r}")
         if seed is not None:
             seed = check_seed("seed", seed)
-        device = _check_device(device)
+        device = check_device(device)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.dtype = dtype
         self.num_envs = num_envs

@@ -55,6 +55,7 @@ def reproduce(
     address: str | None = None,
     progress: bool = True,
     plots: bool = True,
+    device: str | None = None,
 ) -> Reproduction:
     """Run (or resume) ``spec`` and write Table 4, Figure 1 and the summary under ``out_dir``.
 
@@ -65,7 +66,7 @@ def reproduce(
     Args:
         spec: the sweep.
         out_dir: output folder.
-        workers, backend, address, progress: see :func:`~torchrl_nsd.experiments.sweep.run_sweep`.
+        workers, backend, address, progress, device: see :func:`~torchrl_nsd.experiments.sweep.run_sweep`.
         plots: write Figure 1 (needs matplotlib, the ``[plot]`` extra).
 
     Examples:
@@ -82,7 +83,8 @@ def reproduce(
     """
     out = Path(out_dir)
     load_before, start = _load_average(), time.time()
-    outcome = run_sweep(spec, out, workers=workers, backend=backend, address=address, progress=progress)
+    outcome = run_sweep(spec, out, workers=workers, backend=backend, address=address, progress=progress,
+                        device=device)
     timing = {
         "wall_seconds": round(time.time() - start, 1),
         "executed_runs": outcome.executed,
@@ -94,6 +96,7 @@ def reproduce(
         "load_average_after": _load_average(),
         "engine": spec.engine,
         "seeds_per_task": spec.seeds_per_task,
+        "device": device or "cpu",
         "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
     out.mkdir(parents=True, exist_ok=True)

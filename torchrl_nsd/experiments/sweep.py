@@ -260,16 +260,20 @@ def execute_run(cfg: NSDConfig) -> dict:
     return asdict(run(cfg))
 
 
-def execute_runs(task: tuple[str, list[NSDConfig]]) -> list[dict]:
-    """Run one task ``(engine, configs)`` in the current process; one result dict per config.
+def execute_runs(task: tuple) -> list[dict]:
+    """Run one task ``(engine, configs)`` or ``(engine, configs, device)`` in the current process;
+    one result dict per config.
 
-    ``"trainer"``: each config by :func:`execute_run`. ``"batched"``: configs that differ
-    only in their seed, trained together by
-    :class:`~torchrl_nsd.engines.seed_batched.SeedBatchedRunner` (one torch thread).
+    ``"trainer"``: each config by :func:`execute_run` (on the CPU). ``"batched"``: configs that
+    differ only in their seed, trained together by
+    :class:`~torchrl_nsd.engines.seed_batched.SeedBatchedRunner` (one torch thread) on ``device``
+    (default: the CPU).
     """
-    engine, configs = task
+    engine, configs, device = (*task, None) if len(task) == 2 else task
     check_choice("engine", engine, set(ENGINES))
     if engine == "trainer":
+        if device is not None and str(device) != "cpu":
+            raise ValueError(f"the trainer engine runs on the CPU; device={device!r} needs engine='batched'")
         return [execute_run(cfg) for cfg in configs]
     import torch
 
@@ -289,7 +293,7 @@ def execute_runs(task: tuple[str, list[NSDConfig]]) -> list[dict]:
         by_seeds.setdefault(tuple(seeds), []).append(key)
     out: dict[tuple[str, int], dict] = {}
     for seeds, keys in by_seeds.items():
-        for key, results in zip(keys, run_branched([config_of[k] for k in keys], list(seeds))):
+        for key, results in zip(keys, run_branched([config_of[k] for k in keys], list(seeds), device=device)):
             out.update({(key, seed): asdict(r) for seed, r in zip(seeds, results)})
     return [out[(_seedless(c), c.seed)] for c in configs]
 
@@ -383,6 +387,7 @@ def run_sweep(
     progress: bool = True,
     ray_init_kwargs: dict | None = None,
     seeds_per_task: int | None = None,
+    device: str | None = None,
 ) -> SweepOutcome:
     """Run every unfinished run of ``runs``; each result goes to ``<out_dir>/runs/<hash>.json``.
 
@@ -398,6 +403,9 @@ def run_sweep(
         ray_init_kwargs: further arguments of ``ray.init`` (e.g. ``runtime_env``).
         seeds_per_task: seeds of one configuration trained together by the batched engine
             (default: the spec's, else 50).
+        device: where the batched engine trains (e.g. ``"cuda"``; default: the CPU). A
+            device changes a run's roundings, as another CPU kind does, not its distribution,
+            so it is not part of a run's hash.
 
     Returns:
         A :class:`SweepOutcome`; failed runs are logged, listed in ``errors`` and not written.
@@ -427,9 +435,15 @@ def run_sweep(
     if seeds_per_task is None:
         seeds_per_task = runs.seeds_per_task if isinstance(runs, SweepSpec) else 50
     check_positive_int("seeds_per_task", seeds_per_task)
+    if device is not None:
+        from .._validation import check_device
+
+        device = str(check_device(device))  # refused here, not in a worker
+        if device != "cpu" and any(run_list[i].engine != "batched" for i in todo):
+            raise ValueError(f"device={device!r} needs the batched engine (the trainer engine runs on the CPU)")
     if todo:
         tasks = _tasks(run_list, todo, seeds_per_task)
-        items = [(run_list[t[0]].engine, [run_list[i].config for i in t]) for t in tasks]
+        items = [(run_list[t[0]].engine, [run_list[i].config for i in t], device) for t in tasks]
         if backend == "ray":
             stream = _executors.ray_map(execute_runs, items, address=address, init_kwargs=ray_init_kwargs)
         else:

@@ -55,7 +55,7 @@ def reverse_cumsum(x: torch.Tensor, dim: int = -1) -> torch.Tensor:
 def _discount(reward: torch.Tensor, gamma: float | torch.Tensor) -> torch.Tensor:
     """``γ^t r_t``, with ``t`` counted from the start of the trajectory (the last dimension)."""
     t = torch.arange(reward.shape[-1], device=reward.device, dtype=reward.dtype)
-    return reward * torch.as_tensor(gamma).to(reward) ** t
+    return reward * torch.as_tensor(gamma, device=reward.device).to(reward) ** t
 
 
 def gpomdp_weights(
