@@ -441,10 +441,12 @@ class SeedBatchedRunner:
             elif role == "test":
                 testing.append(j)
         results = {}
-        # lines 9–10, a few testing seeds per call: the evaluations of 20 000 states per seed
-        # stay in cache (all 50 seeds at once were measured ~1.4x slower per seed)
-        for start in range(0, len(testing), _TEST_CHUNK):
-            chunk = testing[start : start + _TEST_CHUNK]
+        # lines 9–10, a few testing seeds per call on the CPU: the evaluations of 20 000 states
+        # per seed stay in cache (all 50 seeds at once were measured ~1.4x slower per seed); on
+        # another device (a GPU) every testing seed in one call (fewer kernel launches)
+        size = _TEST_CHUNK if self.device.type == "cpu" else max(1, len(testing))
+        for start in range(0, len(testing), size):
+            chunk = testing[start : start + size]
             results.update(zip(chunk, self._change_tests(batch, params, chunk)))
         for j, record in records.items():
             self.schedules[j].end_iteration(record, results.get(j))
