@@ -233,3 +233,36 @@ def test_construction_leaves_the_global_rng_alone():
     before = torch.get_rng_state()
     SeedBatchedRunner(NSDConfig(**SMALL), seeds=[0, 1])
     assert torch.equal(torch.get_rng_state(), before)
+
+
+def test_a_rollout_that_stops_once_every_trajectory_ended_learns_and_tests_as_stepping_on():
+    """Mountain Car: once every trajectory of the batch has ended, the rollout stops and pads.
+    The oracle is the same runner stepping every env to the horizon (its padding steps real but
+    masked): returns, parameters and change-test records are equal, bitwise."""
+    cfg = NSDConfig(env="mountain_car", num_envs=12, horizon=500, iterations=14, activation=4, window=2,
+                    num_resamples=100, drift_onset=8, progress_bar=False)
+    runs, stepped = {}, {}
+    for early in (True, False):
+        runner = SeedBatchedRunner(cfg, seeds=[0, 2])
+        runner._terminates_early = early  # False: step on to the horizon, as before the early stop
+        counts = []
+        dynamics = runner.base.dynamics
+
+        def counting(state, action, counts=counts, dynamics=dynamics):
+            counts[-1] += 1
+            return dynamics(state, action)
+
+        runner.base.dynamics = counting
+        for _ in range(cfg.iterations):
+            counts.append(0)
+            runner.step()
+        runs[early], stepped[early] = runner, counts
+    assert set(stepped[False]) == {cfg.horizon}
+    assert sum(n < cfg.horizon for n in stepped[True]) >= 3, stepped[True]  # it did stop early
+    a, b = runs[True], runs[False]
+    assert a.returns == b.returns
+    for pa, pb in zip(a.policies, b.policies):
+        for (name, x), (_, y) in zip(pa.named_parameters(), pb.named_parameters()):
+            assert torch.equal(x, y), name
+    tests = [r for s in a.schedules for r in s.history if r["role"] == "test"]
+    assert tests and [s.history for s in a.schedules] == [s.history for s in b.schedules]

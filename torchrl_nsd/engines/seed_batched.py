@@ -69,6 +69,7 @@ from ..detection.schedule import NSDSchedule
 from ..estimators import PerDecisionISEstimator
 from ..objectives.gpomdp import gpomdp_surrogate
 from .result import RunResult
+from ..envs.tasks import TASKS
 from .trainer import NSDConfig, baseline_lr_scheduler, drift_schedule, make_env, make_policy, schedule_kwargs
 
 __all__ = ["SeedBatchedRunner"]
@@ -226,6 +227,7 @@ class SeedBatchedRunner:
                 g.set_state(torch.get_rng_state())  # the action noise continues the seed's stream
                 self.noise.append(g)
         self.base, drifts = split_env(self.envs[0])
+        self._terminates_early = TASKS[cfg.env].terminates_early
         self.drift = drifts  # every seed's drift follows the same iteration clock
         # the policy as plain-tensor calls, as the TensorRolloutCollector runs it: one nn.Module
         # mapping the observation to (loc, scale) of a Gaussian
@@ -403,12 +405,28 @@ class SeedBatchedRunner:
                 values.update(loc=loc, scale=step_scale, action=(loc + eps[:, :, t] * step_scale).detach())
 
         steps = {k: [] for k in ("observation", "action", "loc", "reward", "done")}
-        # no auto-reset: a terminated trajectory keeps stepping and its later steps are masked
+        ended = None  # trajectories terminated so far, on a task that can end early
+        # no auto-reset: a terminated trajectory's later steps are padding (masked)
         for values, out in rollout_steps(base, drift, carrier, act, horizon):
             for key, value in (("observation", values["observation"]), ("action", values["action"]),
                                ("loc", values["loc"]), ("reward", out["reward"]), ("done", out["terminated"])):
                 steps[key].append(value)
-        batch = {k: torch.stack(v, 2) for k, v in steps.items()}  # [S, N, T, ...]
+            if self._terminates_early:
+                ended = out["terminated"] if ended is None else ended | out["terminated"]
+                if bool(ended.all()):  # every trajectory has ended: the rest is padding
+                    break
+        batch = {k: torch.stack(v, 2) for k, v in steps.items()}  # [S, N, t, ...]
+        run = batch["reward"].shape[2]
+        if run < horizon:
+            # the padding steps as constants: zeros, done. Their values are masked everywhere
+            # (the G(PO)MDP weights and returns select the first episode; the change tests'
+            # estimates select valid steps), so learning is bitwise that of stepping on to T
+            # (tests/test_seed_batched.py). Mountain Car's episodes end in ~90-170 of its 500
+            # steps once it has learned: this skips most of its rollout (and its backward).
+            for key, value in batch.items():
+                pad = torch.zeros((*value.shape[:2], horizon - run, *value.shape[3:]), dtype=value.dtype,
+                                  device=value.device)
+                batch[key] = torch.cat((value, pad.fill_(True) if key == "done" else pad), 2)  # [S, N, T, ...]
         batch["reward"] = batch["reward"].squeeze(-1)
         done = batch.pop("done").squeeze(-1)
         done[..., -1] = True  # truncated at the horizon
