@@ -407,13 +407,14 @@ class SeedBatchedRunner:
         steps = {k: [] for k in ("observation", "action", "loc", "reward", "done")}
         ended = None  # trajectories terminated so far, on a task that can end early
         # no auto-reset: a terminated trajectory's later steps are padding (masked)
-        for values, out in rollout_steps(base, drift, carrier, act, horizon):
+        every = 1 if self.device.type == "cpu" else 8  # a check reads the device: not every step on a GPU
+        for t, (values, out) in enumerate(rollout_steps(base, drift, carrier, act, horizon)):
             for key, value in (("observation", values["observation"]), ("action", values["action"]),
                                ("loc", values["loc"]), ("reward", out["reward"]), ("done", out["terminated"])):
                 steps[key].append(value)
             if self._terminates_early:
                 ended = out["terminated"] if ended is None else ended | out["terminated"]
-                if bool(ended.all()):  # every trajectory has ended: the rest is padding
+                if t % every == every - 1 and bool(ended.all()):  # every trajectory has ended: the rest is padding
                     break
         batch = {k: torch.stack(v, 2) for k, v in steps.items()}  # [S, N, t, ...]
         run = batch["reward"].shape[2]
