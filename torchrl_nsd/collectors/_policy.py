@@ -1,17 +1,23 @@
 """The policy of a :class:`~torchrl_nsd.collectors.TensorRolloutCollector` as plain-tensor calls."""
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import (
+    AddStateIndependentNormalScale,
     ProbabilisticTensorDictModule,
     ProbabilisticTensorDictSequential,
     TensorDictModule,
     TensorDictSequential,
 )
 from torch import distributions as D
+from torch import nn
+from torch.nn import functional as F
+from torch.nn.modules import module as _module
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.modules import IndependentNormal
+from torchrl.modules import MLP, IndependentNormal
 
 __all__ = ["UnsupportedRolloutError"]
 
@@ -34,6 +40,77 @@ def _leaf_modules(module) -> list[TensorDictModule]:
             "Use torchrl's Collector."
         )
     return [module]
+
+
+# the scale mappings of tensordict's AddStateIndependentNormalScale that are pure elementwise
+# functions (a custom mapping may be anything: its scale is recomputed at every step)
+_PURE_SCALE_MAPPINGS = ("exp", "softplus", "relu", "none", "expln")
+_ACTIVATIONS = {nn.Tanh: torch.tanh, nn.Sigmoid: torch.sigmoid, nn.Identity: lambda x: x}
+
+
+def _has_hooks(module: nn.Module) -> bool:
+    return bool(
+        module._forward_hooks or module._forward_pre_hooks or module._backward_hooks or module._backward_pre_hooks
+    )
+
+
+def _global_hooks() -> bool:
+    """Whether torch has global module hooks (then every module is called through ``__call__``)."""
+    return bool(
+        _module._global_forward_hooks or _module._global_forward_pre_hooks
+        or _module._global_backward_hooks or _module._global_backward_pre_hooks
+    )
+
+
+def _kernel(module) -> Callable:
+    """``module`` as a plain-tensor function for one rollout: the same ops, without the calls.
+
+    ``nn.Module.__call__`` and the ``forward`` of the containers cost more than the maths of
+    a ``[N, 32]`` layer; what this returns runs the very kernels that ``module(x)`` runs
+    (``F.linear`` with the layer's weight and bias, ``torch.tanh``, ...) in the same order,
+    so its outputs are bitwise those of ``module(x)``. The parameters are bound when it is
+    built: build it again for every rollout (the optimiser updates them between rollouts,
+    ``to_module`` may swap them). A state-independent scale
+    (``AddStateIndependentNormalScale`` with a pure mapping) is computed by the module itself
+    at the first step and reused for the following steps of the same ``loc`` shape (the
+    same parameters, the same shape: the same values). Any other module, or one with hooks,
+    is called as it is.
+    """
+    if _has_hooks(module):
+        return module
+    kind = type(module)
+    if kind is nn.Linear:
+        weight, bias = module.weight, module.bias
+        return lambda x: F.linear(x, weight, bias)
+    if kind in _ACTIVATIONS:
+        return _ACTIVATIONS[kind]
+    if kind is nn.ReLU and not module.inplace:
+        return torch.relu
+    if kind is nn.Sequential or (kind is MLP and not module._reshape_out):
+        chain = [_kernel(m) for m in module]
+        cat = kind is MLP  # MLP.forward concatenates several inputs
+
+        def sequential(*inputs):
+            if cat and len(inputs) > 1:
+                inputs = (torch.cat([*inputs], -1),)
+            (x,) = inputs  # nn.Sequential.forward takes one input
+            for f in chain:
+                x = f(x)
+            return x
+
+        return sequential
+    if kind is AddStateIndependentNormalScale and module.scale_mapping in _PURE_SCALE_MAPPINGS:
+        cache: dict = {}
+
+        def state_independent_scale(loc, *others):
+            scale = cache.get(loc.shape)
+            if scale is None:  # the module's own call (and its shape check) at the first step
+                _, scale, *_ = module(loc)
+                cache[loc.shape] = scale
+            return (loc, scale, *others)
+
+        return state_independent_scale
+    return module
 
 
 class _PolicyPlan:
@@ -78,10 +155,23 @@ class _PolicyPlan:
             k for k in prob.out_keys if not (self.lean and k == self.log_prob_key)
         ]
         self.in_keys = list(policy.in_keys)
+        self._calls = None
+
+    def begin(self) -> None:
+        """Binds the modules' current parameters for one rollout (:func:`_kernel`); call it
+        before the first :meth:`act` of every rollout (without it, :meth:`act` calls the modules)."""
+        if _global_hooks():
+            self._calls = None
+            return
+        self._calls = [(_kernel(module), in_keys, out_keys) for module, in_keys, out_keys in self.steps]
+
+    def end(self) -> None:
+        """Releases what :meth:`begin` bound (the next :meth:`act` calls the modules again)."""
+        self._calls = None
 
     def act(self, values: dict) -> None:
         """Writes the policy outputs for one step into ``values`` (a dict of ``[N, ...]`` tensors)."""
-        for module, in_keys, out_keys in self.steps:
+        for module, in_keys, out_keys in self.steps if self._calls is None else self._calls:
             out = module(*[values[k] for k in in_keys])
             values.update(zip(out_keys, out if isinstance(out, tuple) else (out,)))
         if self.lean:  # Normal.rsample: loc + eps * scale, eps = empty(shape).normal_() (= randn)

@@ -176,11 +176,15 @@ class TensorRolloutCollector(BaseCollector):
         root = {k: [] for k in ("observation", "state", "step_count", "traj_ids", *plan.out_keys)}
         nxt = {k: [] for k in ("observation", "state", "step_count", "reward", "done", "terminated", "truncated")}
         steps = rollout_steps(self._base, drift, carrier, act, self.frames_per_batch, action_key=plan.action_key, reset=reset)
-        for values, out in steps:
-            for key, lst in root.items():
-                lst.append(values[key])
-            for key, lst in nxt.items():
-                lst.append(out[key])
+        plan.begin()
+        try:
+            for values, out in steps:
+                for key, lst in root.items():
+                    lst.append(values[key])
+                for key, lst in nxt.items():
+                    lst.append(out[key])
+        finally:
+            plan.end()
         self._carrier = {**carrier, "drift": drift_values}
         return self._assemble(root, nxt, drift, first_drift)
 
