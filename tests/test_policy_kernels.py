@@ -93,3 +93,14 @@ def test_hooks_and_global_hooks_are_honoured():
     calls.clear()
     collector.rollout()
     assert calls == []
+
+
+def test_patched_forward_is_called():
+    torch.manual_seed(0)
+    net = NETS["make_policy"]()
+    layer = net[0][0]
+    layer.forward = lambda x: torch.zeros(x.shape[:-1] + (layer.out_features,))
+    x = torch.randn(N, 3)
+    with torch.no_grad():
+        for a, b in zip(net(x), _kernel(net)(x)):
+            assert torch.equal(a, b)

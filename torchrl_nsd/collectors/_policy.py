@@ -73,10 +73,11 @@ def _kernel(module) -> Callable:
     ``to_module`` may swap them). A state-independent scale
     (``AddStateIndependentNormalScale`` with a pure mapping) is computed by the module itself
     at the first step and reused for the following steps of the same ``loc`` shape (the
-    same parameters, the same shape: the same values). Any other module, or one with hooks,
+    same parameters, the same shape: the same values). Any other module (subclasses and
+    parametrized modules included), one with hooks or with a ``forward`` set on the instance,
     is called as it is.
     """
-    if _has_hooks(module):
+    if _has_hooks(module) or "forward" in vars(module):  # hooks, or a forward patched on the instance
         return module
     kind = type(module)
     if kind is nn.Linear:
