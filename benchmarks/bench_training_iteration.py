@@ -16,7 +16,8 @@ A trainer iteration is the time between two consecutive ``post_steps_log`` calls
 stores the batch in the first half of each window of 2k iterations and runs one test
 (PDIS + bootstrap) in the second half, so both halves are reported, with their average
 (the mean cost over a window of 2k). Also reported: collection alone (``rollout only``).
-Medians; ratios are taken within this run.
+Medians; ratios are taken within this run, on the wall clock and, less sensitive to other
+processes on a shared machine, on the thread's CPU time (``time.thread_time``; one torch thread).
 
 Per stage (unless ``--no-stages``): a second, instrumented trainer run per path and round
 splits each iteration into the collector's rollout, the detector hook (storing: episode
@@ -73,10 +74,12 @@ class _Stamp:
     def __init__(self, acc: dict):
         self.acc = acc
         self.times: list[float] = []
+        self.cpu: list[float] = []  # the thread's CPU time (less sensitive to other processes)
         self.stages: list[dict] = []
 
     def __call__(self, batch):
         self.times.append(time.perf_counter())
+        self.cpu.append(time.thread_time())
         self.stages.append(dict(self.acc))
         self.acc.clear()
 
@@ -117,9 +120,11 @@ def _instrument(trainer, hooks: dict, acc: dict) -> None:
 
 
 def trainer_iterations(
-    fast: bool, iterations: int, window: int, stages: dict | None = None
+    fast: bool, iterations: int, window: int, stages: dict | None = None, cpu: dict | None = None
 ) -> dict[str, list[float]]:
     """Per-iteration seconds of a trainer run, split by the detector's role (store/test).
+
+    With ``cpu`` (a dict), also fills ``cpu[role]`` with the thread CPU seconds per iteration.
 
     With ``stages`` (a dict), also fills ``stages[role][stage]`` with the seconds of each
     stage of :data:`STAGES` per iteration (``glue``: the iteration less the timed stages).
@@ -140,6 +145,8 @@ def trainer_iterations(
     for i in range(2, len(stamp.times)):
         total = stamp.times[i] - stamp.times[i - 1]
         out.setdefault(roles[i], []).append(total)
+        if cpu is not None:
+            cpu.setdefault(roles[i], []).append(stamp.cpu[i] - stamp.cpu[i - 1])
         if stages is not None:
             parts = {k: stamp.stages[i].get(k, 0.0) for k in STAGES if k != "glue"}
             parts["glue"] = total - sum(parts.values())
@@ -159,16 +166,19 @@ def rollout_only(fast: bool, reps: int) -> list[float]:
     return times[1:]
 
 
-def bare_iterations(reps: int, parts: dict | None = None) -> list[float]:
+def bare_iterations(reps: int, parts: dict | None = None, cpu: list | None = None) -> list[float]:
     """Seconds per ``bare_gpomdp_iteration``; with ``parts``, also the rollout and the
-    optimisation of :func:`bare_split_iteration` (the same code in two halves), interleaved."""
+    optimisation of :func:`bare_split_iteration` (the same code in two halves), interleaved;
+    with ``cpu``, appends the thread CPU seconds of each iteration."""
     net, log_std, opt = make_bare_loop()
     bare_gpomdp_iteration(net, log_std, opt)  # warm-up
     times = []
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         bare_gpomdp_iteration(net, log_std, opt)
         times.append(time.perf_counter() - t0)
+        if cpu is not None:
+            cpu.append(time.thread_time() - c0)
         if parts is not None:
             for k, v in bare_split_iteration(net, log_std, opt).items():
                 parts.setdefault(k, []).append(v)
@@ -211,12 +221,18 @@ def main() -> None:
     data: dict[str, list[float]] = {}
     stages: dict[str, dict] = {name: {} for name in paths}
     bare_parts: dict[str, list[float]] = {}
+    cpu: dict[str, list[float]] = {"bare": []}
     for r in range(args.rounds):
         order = list(paths) if r % 2 == 0 else list(paths)[::-1]
-        data.setdefault("bare", []).extend(bare_iterations(args.iterations, None if args.no_stages else bare_parts))
+        data.setdefault("bare", []).extend(
+            bare_iterations(args.iterations, None if args.no_stages else bare_parts, cpu=cpu["bare"])
+        )
         for name in order:
-            for role, ts in trainer_iterations(paths[name], args.iterations, args.window).items():
+            roles_cpu: dict[str, list[float]] = {}
+            for role, ts in trainer_iterations(paths[name], args.iterations, args.window, cpu=roles_cpu).items():
                 data.setdefault(f"{name}/{role}", []).extend(ts)
+            for role, ts in roles_cpu.items():
+                cpu.setdefault(f"{name}/{role}", []).extend(ts)
             data.setdefault(f"{name}/rollout", []).extend(rollout_only(paths[name], max(4, args.iterations // 2)))
             if not args.no_stages:  # a separate, instrumented run (its wrappers stay out of the timings above)
                 trainer_iterations(paths[name], args.iterations, args.window, stages=stages[name])
@@ -239,6 +255,13 @@ def main() -> None:
         print(f"  {part:7s} fast {med[f'fast/{part}'] / bare:5.2f}   collector "
               f"{med[f'collector/{part}'] / bare:5.2f}   collector/fast "
               f"{med[f'collector/{part}'] / med[f'fast/{part}']:5.1f}")
+    cmed = {k: statistics.median(v) for k, v in cpu.items() if v}
+    for name in paths:
+        cmed[f"{name}/window"] = (cmed[f"{name}/store"] + cmed[f"{name}/test"]) / 2
+    print(f"the same ratios on the thread's CPU time (bare {cmed['bare'] * 1e3:.1f} ms; less sensitive to other processes):")
+    for part in ("store", "test", "window"):
+        print(f"  {part:7s} fast {cmed[f'fast/{part}'] / cmed['bare']:5.2f}   collector "
+              f"{cmed[f'collector/{part}'] / cmed['bare']:5.2f}")
     if args.no_stages:
         return
     # per stage: medians of each stage (their sum need not be the iteration's median), as a
