@@ -78,7 +78,8 @@ class ShrinkAndPerturb(OptimizerReset):
             raise ValueError("ShrinkAndPerturb has no parameters: pass params= or bind(optimizers, params)")
         with torch.no_grad():
             for p in self._params:
-                eps = torch.randn(p.shape, generator=self.generator).to(dtype=p.dtype, device=p.device)
+                eps = torch.randn(p.shape, generator=self.generator, device=self.generator.device)
+                eps = eps.to(dtype=p.dtype, device=p.device)
                 p.copy_(self.shrink * p + self.noise * eps)
 
     def on_alarm(self, iteration: int) -> None:

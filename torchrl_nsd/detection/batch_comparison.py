@@ -234,7 +234,7 @@ def change_test_from_distributions(
     res = bootstrap_mean_test(
         estimates[0], estimates[1], alpha=alpha, num_resamples=num_resamples, generator=generator
     )
-    reject = res.reject if isinstance(res.reject, torch.Tensor) else torch.tensor(res.reject)
+    reject = res.reject if isinstance(res.reject, torch.Tensor) else torch.tensor(res.reject, device=res.pvalue.device)
     return BatchedChangeTestResult(
         reject=reject,
         statistic=res.statistic,

@@ -98,7 +98,7 @@ def _moments_and_mask(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor,
 def _as_sample(name: str, value) -> torch.Tensor:
     if not isinstance(value, torch.Tensor):
         try:
-            value = torch.as_tensor(value, dtype=torch.float64)
+            value = torch.as_tensor(value, dtype=torch.float64, device="cpu")  # data from nothing: CPU
         except (TypeError, ValueError, RuntimeError) as err:
             raise ValueError(f"{name} must be a tensor of real numbers: {err}") from None
     if value.is_complex():
@@ -160,11 +160,15 @@ def _resample_moments(
     ``(Σx² - n x̄²) / (n - 1)``: accurate here because the values are deviations from
     the original mean (the resample mean is small compared to the spread); several times
     faster than ``torch.var_mean``. Clamped at 0 against rounding.
+
+    The indices are drawn on the generator's device (the global CPU generator's for None)
+    and moved to ``dev``'s: the same draws whatever the device of the data.
     """
     rows, n = dev.shape
     dtype = torch.int32 if rows * n < 2**31 else torch.int64
-    idx = torch.randint(n, (rows, num_resamples, n), generator=generator, device=dev.device,
-                        dtype=dtype)
+    draw_device = torch.device("cpu") if generator is None else generator.device
+    idx = torch.randint(n, (rows, num_resamples, n), generator=generator, device=draw_device,
+                        dtype=dtype).to(dev.device)
     if rows > 1:
         idx += torch.arange(0, rows * n, n, device=dev.device, dtype=dtype).view(rows, 1, 1)
     star = dev.reshape(-1).index_select(0, idx.view(-1)).view(idx.shape)

@@ -18,7 +18,7 @@ __all__ = ["log_d2_gaussian", "log_d2_categorical"]
 def _as_tensor(name: str, value) -> torch.Tensor:
     if not isinstance(value, torch.Tensor):
         try:
-            value = torch.as_tensor(value, dtype=torch.get_default_dtype())
+            value = torch.as_tensor(value, dtype=torch.get_default_dtype(), device="cpu")  # data from nothing: CPU
         except (TypeError, ValueError, RuntimeError) as err:
             raise ValueError(f"{name} must be a tensor or convertible to one") from err
     if not torch.is_floating_point(value):

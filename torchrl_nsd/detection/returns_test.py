@@ -168,7 +168,7 @@ def returns_change_test(
         pvalue=pvalue,
         estimate_new=new.mean(-1),
         estimate_old=old.mean(-1),
-        ess_new=torch.full(shape, float(new.shape[-1]), dtype=torch.float64),
-        ess_old=torch.full(shape, float(old.shape[-1]), dtype=torch.float64),
+        ess_new=torch.full(shape, float(new.shape[-1]), dtype=torch.float64, device=new.device),
+        ess_old=torch.full(shape, float(old.shape[-1]), dtype=torch.float64, device=old.device),
     )
     return result[0] if new.dim() == 1 else result

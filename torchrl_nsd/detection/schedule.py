@@ -197,7 +197,7 @@ class NSDSchedule:
         w = self.convergence_window
         if len(self.returns) < w:
             return False
-        recent = torch.tensor(self.returns[-w:], dtype=torch.float64)
+        recent = torch.tensor(self.returns[-w:], dtype=torch.float64, device="cpu")
         first, second = recent[: w // 2].mean(), recent[w // 2 :].mean()
         return bool((second - first).abs() <= self.convergence_rtol * first.abs().clamp_min(1e-12))
 

@@ -112,7 +112,7 @@ class _Streams:
 
     def __init__(self, num_streams: int, horizon: int, chunk: int, seed: int, scale, reference):
         base = torch.Generator().manual_seed(seed)
-        self.seeds = torch.randint(2**62, (num_streams,), generator=base).tolist()
+        self.seeds = torch.randint(2**62, (num_streams,), generator=base, device=base.device).tolist()
         self.horizon, self.chunk, self.scale, self.reference = horizon, chunk, scale, reference
 
     def __iter__(self):
@@ -124,9 +124,9 @@ class _Streams:
         for start in range(0, self.horizon, self.chunk):
             size = min(self.chunk, self.horizon - start)
             if self.reference is None:
-                values = torch.randn(size, generator=gen, dtype=torch.float64) * self.scale
+                values = torch.randn(size, generator=gen, dtype=torch.float64, device=gen.device) * self.scale
             else:
-                idx = torch.randint(self.reference.numel(), (size,), generator=gen)
+                idx = torch.randint(self.reference.numel(), (size,), generator=gen, device=gen.device)
                 values = self.reference[idx]
             yield from values.tolist()
 
@@ -286,7 +286,8 @@ class StreamingDetector:
         if (noise_scale is None) == (reference is None):
             raise ValueError("give exactly one of noise_scale and reference")
         if reference is not None:
-            reference = torch.as_tensor(reference, dtype=torch.float64).flatten()
+            # the simulation runs on CPU, with CPU generators
+            reference = torch.as_tensor(reference, dtype=torch.float64, device="cpu").flatten()
             if reference.numel() < 2 or not bool(reference.isfinite().all()):
                 raise ValueError("reference must hold at least 2 finite values")
             scale = float(reference.std())

@@ -209,6 +209,8 @@ class EpisodeAssembler:
         if not isinstance(batch, TensorDictBase) or batch.batch_dims < 1:
             raise ValueError("expected a TensorDict with a time dimension (batch_size [..., T])")
         rows, length, seg = self._read(batch)
+        # the indices below go where the steps are (a TensorDict's own device may be None)
+        device = batch.get(self.done_key).device
         data = batch if self.keys is None else batch.select(*self.keys, strict=False)
         data = data.reshape(-1)
         pool_size = 0 if self._pool is None else self._pool.numel()
@@ -246,28 +248,29 @@ class EpisodeAssembler:
         source = data if self._pool is None else torch.cat([self._pool, data], 0)
         self._pool, self._pending, pos = None, {}, 0
         if pending:
-            self._pool = source[torch.tensor([i for index, _ in pending.values() for i in index])]
+            self._pool = source[torch.tensor([i for index, _ in pending.values() for i in index], device=device)]
             for key, (index, nxt) in pending.items():
                 self._pending[key] = (pos, len(index), nxt)
                 pos += len(index)
         self._orphans = orphans
         self.batches_seen += 1
         self.rows_are_episodes = batch.batch_dims == 2 and rows > 0 and all(row_ok)
-        return functools.partial(self._gather, source, emitted)
+        return functools.partial(self._gather, source, emitted, device)
 
-    def _gather(self, source: TensorDictBase, episodes: list[list[int]]) -> TensorDictBase:
-        """The episodes (lists of indices into ``source``) as one zero-padded ``[n, T_max]`` batch."""
+    def _gather(self, source: TensorDictBase, episodes: list[list[int]], device: torch.device) -> TensorDictBase:
+        """The episodes (lists of indices into ``source``, whose steps are on ``device``) as one
+        zero-padded ``[n, T_max]`` batch."""
         if not episodes:
             out = source[:0].unsqueeze(-1)[:, :0].clone()
-            out.set(self.mask_key, torch.zeros(0, 0, dtype=torch.bool, device=out.device))
+            out.set(self.mask_key, torch.zeros(0, 0, dtype=torch.bool, device=device))
             return out
         longest = max(len(ep) for ep in episodes)
         zero = source.numel()  # one zero step appended at the end: the padding
-        index = torch.tensor([ep + [zero] * (longest - len(ep)) for ep in episodes])
+        index = torch.tensor([ep + [zero] * (longest - len(ep)) for ep in episodes], device=device)
         source = torch.cat([source, source[:1].clone().zero_()], 0)
         out = source[index]
-        lengths = torch.tensor([len(ep) for ep in episodes])
-        out.set(self.mask_key, (torch.arange(longest) < lengths.unsqueeze(-1)).to(out.device))
+        lengths = torch.tensor([len(ep) for ep in episodes], device=device)
+        out.set(self.mask_key, torch.arange(longest, device=device) < lengths.unsqueeze(-1))
         return out
 
     # -- checkpointing ---------------------------------------------------------------
