@@ -432,7 +432,7 @@ def adaptation(device):
 
     def run():
         model = copy.deepcopy(net)
-        opt = torch.optim.Adam(model.parameters(), lr=torch.tensor(1e-3, device=device))
+        opt = torch.optim.Adam(model.parameters(), lr=1e-3)
         model(torch.ones(4, 3, device=device)).sum().backward()
         opt.step()
         strategy = ShrinkAndPerturb(opt, shrink=0.5, noise=0.1, params=model.parameters(), seed=3)
@@ -440,7 +440,7 @@ def adaptation(device):
         strategy.on_alarm(2)
         reset = OptimizerReset(opt, regime_lr=1e-5)
         reset.on_arm(3)
-        return dict(model.named_parameters()), opt.param_groups[0]["lr"].clone(), len(opt.state)
+        return dict(model.named_parameters()), opt.param_groups[0]["lr"], len(opt.state)
 
     return run
 
