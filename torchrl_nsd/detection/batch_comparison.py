@@ -89,6 +89,12 @@ def _target_log_prob(kind: str, params: tuple, action: torch.Tensor) -> torch.Te
     return torch.log(probs.gather(-1, action.long().unsqueeze(-1)).squeeze(-1))
 
 
+def _bad_valid_steps(target_lp: torch.Tensor, td: TensorDictBase, estimator) -> bool:
+    """Whether ``target_lp`` is NaN or +inf at a valid step of ``td`` (-inf is weight 0: allowed)."""
+    valid = valid_step_mask(td, estimator.done_key, estimator.mask_key)
+    return bool(((target_lp.isnan() | (target_lp == float("inf"))) & valid.reshape(target_lp.shape)).any())
+
+
 def change_test(
     policy,
     batch_new: TensorDictBase,
@@ -214,8 +220,8 @@ def change_test_from_distributions(
             target = (optimal_target_categorical(p_new[0], p_old[0]),)
         td = td.copy()
         target_lp = _target_log_prob(kind, target, td.get(action_key))
-        valid = valid_step_mask(td, estimator.done_key, estimator.mask_key)
-        if bool(((target_lp.isnan() | (target_lp == float("inf"))) & valid.reshape(target_lp.shape)).any()):
+        # a finite sum means finite entries (NaN and inf propagate): then nothing to look at
+        if not bool(target_lp.sum().isfinite()) and _bad_valid_steps(target_lp, td, estimator):
             raise ValueError(
                 "change_test: the target policy π_μ has NaN or +inf log-probabilities (a degenerate "
                 "target scale): the two compared policies are too far apart, too concentrated or "

@@ -167,9 +167,11 @@ def _newton_step_of(ww, g_mu, g_v, a, b, e, u_mu, u_v, pb):
         a.addcmul_(wu_mu, u_mu)
         b.addcmul_(wu_mu, u_v)
         e.addcmul_(wu_v, u_v)
-        inv_det = torch.addcmul(a * e, b, b, value=-1.0).reciprocal_()
-        p_mu = torch.addcmul(b * g_v, e, g_mu, value=-1.0).mul_(inv_det)
-        p_v = torch.addcmul(b.mul_(g_mu), a, g_v, value=-1.0).mul_(inv_det)
+        # results go into buffers whose values are not needed any more: a new buffer of a
+        # large batch can cost more (page faults) than the arithmetic
+        inv_det = torch.mul(a, e, out=u_mu).addcmul_(b, b, value=-1.0).reciprocal_()
+        p_mu = torch.mul(b, g_v, out=wu_mu).addcmul_(e, g_mu, value=-1.0).mul_(inv_det)
+        p_v = b.mul_(g_mu).addcmul_(a, g_v, value=-1.0).mul_(inv_det)
         slope = g_mu.mul_(p_mu).addcmul_(g_v, p_v)
         return p_mu, p_v, slope
     s = pb.col(ww.sqrt_())
@@ -196,9 +198,10 @@ def _max_step(v, p_v, room, pb):
 
     ``room = v_max - v``. The largest feasible α is ``1 / max_j rate_j`` with
     ``rate = max(-p_v / v, p_v / room)`` (one of the two is >= 0); returns
-    ``min(1, 0.99 / rate)`` per state.
+    ``min(1, 0.99 / rate)`` per state. Overwrites ``room``.
     """
-    rate = torch.maximum(p_v / v.neg(), p_v / room)
+    rate = v.neg()
+    rate = torch.maximum(torch.div(p_v, rate, out=rate), torch.div(p_v, room, out=room), out=rate)
     if not pb.flat:
         rate = rate.amax(-1)
     return rate.clamp_(min=_FRACTION_TO_BOUNDARY).reciprocal_().mul_(_FRACTION_TO_BOUNDARY)
@@ -224,29 +227,35 @@ def _start_and_direction(m1, q1, m2, q2, pb):
     derivatives of :func:`_newton_direction` (same formulas with ``δ1/c1 = -k``,
     ``δ2/c2 = k`` and ``w1 + w2 = 1``) and spares the cancellation in ``μ0 - m_i``.
     Returns ``(μ0, v0, p_μ, p_v, gᵀp, v_max - v0)``.
+
+    Temporaries are updated in place where the value they hold is not needed any more (the
+    same operations: a new buffer of a large batch costs page faults).
     """
-    p4 = 4.0 * q1 * q2
+    p4 = (4.0 * q1).mul_(q2)
     dq = q1 - q2
-    v_a = (2.0 * p4) / torch.addcmul(p4, dq, dq, value=9.0).sqrt_().add_(q1 + q2, alpha=3.0)
+    den = torch.addcmul(p4, dq, dq, value=9.0).sqrt_().add_(q1 + q2, alpha=3.0)
+    v_a = p4.mul_(2.0).div_(den)
     delta = m1 - m2
     t = 4.0 * v_a
-    v = v_a.mul_(t).div_(torch.addcmul(t, delta, delta))  # v_a / (1 + Δ²/(4 v_a))
+    v = v_a.mul_(t).div_(t.addcmul_(delta, delta))  # v_a / (1 + Δ²/(4 v_a))
     c1, c2 = pb.two_q1 - v, pb.two_q2 - v
-    k = delta.div_(c1 + c2)  # Δ / (c1 + c2)
+    k = delta.div_(torch.add(c1, c2, out=t))  # Δ / (c1 + c2)
     mu = torch.addcmul(m2, k, c2)  # (m1 c2 + m2 c1) / (c1 + c2)
-    ic1, ic2 = c1.reciprocal(), c2.reciprocal()
+    ic1, ic2 = c1.reciprocal(), c2.reciprocal_()
     k2 = k * k
     # r = L1 - L2 = log(q1/q2) + δ1²/c1 - δ2²/c2 - ½ log(c1/c2), δ1²/c1 - δ2²/c2 = 2k²(q1 - q2)
-    r = pb.rowsum(torch.addcmul(pb.log_q12, k2, dq, value=2.0).sub_(c1.mul_(ic2).log_(), alpha=0.5))
-    w1, w2 = _weights(r)
+    r = torch.addcmul(pb.log_q12, k2, dq, value=2.0, out=den if pb.flat else None)
+    r = pb.rowsum(r.sub_(c1.mul_(ic2).log_(), alpha=0.5))
+    w1, w2 = torch.sigmoid(r), r.neg_().sigmoid_()  # _weights(r), r overwritten
     inv_v = v.reciprocal()
     w1c, w2c = pb.col(w1), pb.col(w2)
     p1, p2 = w1c * ic1, w2c * ic2  # w_i / c_i
     pp = p1 + p2
-    g_mu = k.mul(w2c - w1c).mul_(2.0)  # 2 (w1 δ1/c1 + w2 δ2/c2)
+    # 2 (w1 δ1/c1 + w2 δ2/c2)
+    g_mu = (w2c - w1c).mul_(k).mul_(2.0) if pb.flat else k.mul(w2c - w1c).mul_(2.0)
     g_v = (pp - inv_v).mul_(0.5).add_(k2)
     b = (p2 - p1).mul_(k).mul_(2.0)
-    e = torch.addcmul(p1.mul_(ic1), p2, ic2).add_(inv_v.square_()).mul_(0.5)
+    e = p1.mul_(ic1).addcmul_(p2, ic2).add_(inv_v.square_()).mul_(0.5)
     a = pp.mul_(2.0)
     e.addcmul_(k2, a)  # + 2k² (w1/c1 + w2/c2)
     u_mu = k.mul_(-4.0)
@@ -429,14 +438,21 @@ def optimal_target_gaussian(
     if loc1.numel() == 0:
         return loc1.detach().clone(), scale1.detach().clone()
     m1, m2 = (x.detach().to(torch.float64).reshape(-1, d) for x in (loc1, loc2))
-    q1, q2 = (x.detach().to(torch.float64).reshape(-1, d).square() for x in (scale1, scale2))
+    q1, q2 = (_squared_float64(x, d) for x in (scale1, scale2))
     flat = d == 1
     if flat:  # one action dimension: work on [n] tensors (see _Problem)
         m1, q1, m2, q2 = (x.view(-1) for x in (m1, q1, m2, q2))
     mu, v = _newton_solve(m1, q1, m2, q2, flat, max_iter=max_iter, tol=tol)
     if flat:
         m1, q1, m2, q2, mu, v = (x.view(-1, 1) for x in (m1, q1, m2, q2, mu, v))
-    return mu.reshape(shape).to(out_dtype), v.sqrt().reshape(shape).to(out_dtype)
+    return mu.reshape(shape).to(out_dtype), v.sqrt_().reshape(shape).to(out_dtype)  # v is ours
+
+
+def _squared_float64(x, d):
+    """``x²`` in float64, shape ``[-1, d]``: squared in place when the conversion copied ``x``
+    (a new buffer of a large batch is not free)."""
+    y = x.detach().to(torch.float64).reshape(-1, d)
+    return y.square_() if x.dtype != torch.float64 else y.square()
 
 
 def _newton_solve(m1, q1, m2, q2, flat, *, max_iter, tol):
@@ -499,8 +515,12 @@ def _newton_solve(m1, q1, m2, q2, flat, *, max_iter, tol):
         lam2 = None if lam2_max <= min(tol, _ARMIJO_SKIP) else slope.neg()
         pending = None if lam2_max <= _ARMIJO_SKIP else (mu_a, v_a, p_mu, p_v, f, slope, alpha, lam2)
         a = pb.col(alpha)
-        mu_a = torch.addcmul(mu_a, a, p_mu)
-        v_a = torch.addcmul(v_a, a, p_v)
+        if pending is None:  # nothing refers to the current point: step in place
+            mu_a.addcmul_(a, p_mu)
+            v_a.addcmul_(a, p_v)
+        else:
+            mu_a = torch.addcmul(mu_a, a, p_mu)
+            v_a = torch.addcmul(v_a, a, p_v)
         # states within tol of the optimum take this (feasible) Newton step and stop
         keep = None if lam2_max <= tol else (~(lam2 <= tol)).nonzero().squeeze(-1)
         if keep is not None and keep.numel() == mu_a.shape[0]:
