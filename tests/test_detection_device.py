@@ -472,6 +472,23 @@ class TestDefaultDeviceMeta:
             CASES["renyi_target"]("cpu")()
         assert calls["_backtrack"] > 0 and calls["_dual_solve"] > 0, calls
 
+    @pytest.mark.parametrize("per_test", [False, True], ids=["one_generator", "per_test_generators"])
+    def test_the_bootstrap_draws_on_the_generators_device(self, per_test):
+        """Data on another device than the CPU generators (meta here, CUDA in use): the resampling
+        indices are drawn on the generators, exactly as for CPU data, then moved to the data."""
+        g = _gen(0)
+        dev_x, dev_y = torch.randn(3, 10, generator=g, dtype=torch.float64), torch.randn(3, 7, generator=g, dtype=torch.float64)
+
+        def generators():
+            return [_gen(s) for s in range(3)] if per_test else _gen(1)
+
+        on_cpu, on_meta = generators(), generators()
+        expected = bootstrap_module._bootstrap_statistics(dev_x, dev_y, B, on_cpu)
+        got = bootstrap_module._bootstrap_statistics(dev_x.to("meta"), dev_y.to("meta"), B, on_meta)
+        assert got.device.type == "meta" and got.shape == expected.shape
+        for a, b in zip(on_meta if per_test else [on_meta], on_cpu if per_test else [on_cpu]):
+            assert torch.equal(a.get_state(), b.get_state())  # the same draws
+
     def test_a_forgotten_device_is_caught(self):
         """The check itself: a factory call without ``device=`` fails under the meta default device."""
 
