@@ -159,8 +159,8 @@ def renyi_target(device):
     g = _gen(2)
     flat, wide = _gaussian_pairs(g, 40, 1), _gaussian_pairs(g, 40, 3)
     low = tuple(x.float() for x in _gaussian_pairs(g, 10, 2))
-    far = _gaussian_pairs(g, 6, 2)[:2] + tuple(_gaussian_pairs(g, 6, 2)[2:])
-    far = (far[0], far[1], far[0] + 50.0, far[3])  # every state far apart
+    m1, s1, _, s2 = _gaussian_pairs(g, 6, 2)
+    far = (m1, s1, m1 + 50.0, s2)  # every state far apart
     p1 = torch.softmax(torch.randn(7, 4, generator=g, dtype=torch.float64), -1)
     p2 = torch.softmax(3.0 * torch.randn(7, 4, generator=g, dtype=torch.float64), -1)
     p2[0, 1] = 0.0  # an action one policy never takes
