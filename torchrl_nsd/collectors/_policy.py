@@ -115,14 +115,14 @@ def _kernel(module) -> Callable:
 
 
 class _PolicyPlan:
-    """The policy as plain-tensor calls: its ``nn.Module``\\ s, then the distribution.
+    """The policy as plain-tensor calls: its ``nn.Module`` steps, then the distribution.
 
     ``lean``: a Gaussian sampled at random with no custom generator, for which a step draws
     ``eps`` exactly as ``Normal.rsample`` does and the log-probabilities are computed once
     for the whole batch by the actor's own :meth:`log_prob`. Otherwise each step calls the
     probabilistic module on a small tensordict of its parameters.
 
-    Between :meth:`begin` and :meth:`end` (one rollout) the ``nn.Module``\ s run as the
+    Between :meth:`begin` and :meth:`end` (one rollout) the modules run as the
     plain-tensor kernels of :func:`_kernel` (bitwise the same outputs, without the per-call
     overhead of ``nn.Module``, ~0.7x the time of a paper-sized rollout).
     """
