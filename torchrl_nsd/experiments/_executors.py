@@ -32,9 +32,36 @@ def _format_error(err: BaseException) -> str:
     return "".join(traceback.format_exception(type(err), err, err.__traceback__))
 
 
+def _keep_freed_memory() -> bool:
+    """Tell glibc's malloc to keep freed memory in the process (Linux; elsewhere a no-op).
+
+    By default glibc returns the freed top of the heap to the system and serves blocks over
+    128 KiB-32 MiB by ``mmap``, so each new ``[S, N, 32]`` activation of a training iteration
+    page-faults its memory in again (thousands of minor faults per change test). Raising both
+    thresholds to 1 GiB keeps a worker's memory at its peak (about 1 GB) and changes no number:
+    measured 8 % less time per seed-iteration of the seed engine (S = 25, three alternating
+    process pairs, 31.7/28.2, 28.7/26.4, 29.5/27.6 ms). Only the sweep's own worker processes
+    do this; a process that imports the library keeps its allocator as it is.
+    """
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if not name or not os.uname().sysname == "Linux":
+        return False
+    try:
+        libc = ctypes.CDLL(name)
+        m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
+        return bool(libc.mallopt(m_trim_threshold, 1 << 30)) and bool(libc.mallopt(m_mmap_threshold, 1 << 30))
+    except (OSError, AttributeError):  # not glibc
+        return False
+
+
 def _init_worker() -> None:
-    """One intra-op and one inter-op torch thread per worker: the runs' tensors are tiny."""
+    """One intra-op and one inter-op torch thread per worker: the runs' tensors are tiny; freed
+    memory kept in the worker (:func:`_keep_freed_memory`)."""
     os.environ["OMP_NUM_THREADS"] = "1"
+    _keep_freed_memory()
     import torch
 
     torch.set_num_threads(1)
