@@ -44,7 +44,8 @@ def main(argv=None) -> None:
     p.add_argument("--window", type=int, default=5, help="k: k storing then k testing iterations are timed")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    bare = statistics.median(bare_iterations(2 * args.window))
+    bare_iterations(6)  # a fresh process's first iterations are slow (measured 80-110 ms against ~60 warm)
+    bare = statistics.median(bare_iterations(max(6, 2 * args.window)))
     ref = trainer_iterations(True, 2 * args.window, args.window)
     t_store, t_test = statistics.median(ref["store"]), statistics.median(ref["test"])
     print(f"bare torch loop: {1e3 * bare:.1f} ms per iteration; Trainer over a 2k window: "
