@@ -47,8 +47,8 @@ def _pendulum_step(th, thdot, u):
     return th + thdot * 0.05, thdot, -cost
 
 
-def bare_gpomdp_iteration(net, log_std, opt, gamma=0.99):
-    """A bare batched torch rollout + G(PO)MDP loss + backward + Adam step (Pendulum)."""
+def bare_rollout(net, log_std):
+    """The rollout half of :func:`bare_gpomdp_iteration`: ``[N, T]`` observations, actions, rewards."""
     th = torch.rand(N) * 2 * torch.pi - torch.pi
     thdot = torch.rand(N) * 2 - 1
     obs, acts, rews = [], [], []
@@ -58,7 +58,12 @@ def bare_gpomdp_iteration(net, log_std, opt, gamma=0.99):
             a = net(o) + log_std.exp() * torch.randn(N, 1)
             th, thdot, r = _pendulum_step(th, thdot, a.squeeze(-1))
             obs.append(o), acts.append(a), rews.append(r)
-    obs, acts, rews = torch.stack(obs, 1), torch.stack(acts, 1), torch.stack(rews, 1)
+    return torch.stack(obs, 1), torch.stack(acts, 1), torch.stack(rews, 1)
+
+
+def bare_update(net, log_std, opt, batch, gamma=0.99):
+    """The optimisation half of :func:`bare_gpomdp_iteration`: G(PO)MDP loss, backward, Adam step."""
+    obs, acts, rews = batch
     logp = torch.distributions.Normal(net(obs), log_std.exp()).log_prob(acts).sum(-1)
     x = rews * gamma ** torch.arange(T)
     x = x - x.mean(0)
@@ -67,6 +72,11 @@ def bare_gpomdp_iteration(net, log_std, opt, gamma=0.99):
     opt.zero_grad()
     loss.backward()
     opt.step()
+
+
+def bare_gpomdp_iteration(net, log_std, opt, gamma=0.99):
+    """A bare batched torch rollout + G(PO)MDP loss + backward + Adam step (Pendulum)."""
+    bare_update(net, log_std, opt, bare_rollout(net, log_std), gamma)
 
 
 def make_bare_loop(seed: int = 0):

@@ -37,7 +37,7 @@ import statistics
 import time
 
 import torch
-from bench_detection import N, T, _pendulum_step, bare_gpomdp_iteration, make_bare_loop  # noqa: E402  (benchmarks/ is on sys.path)
+from bench_detection import N, T, bare_gpomdp_iteration, bare_rollout, bare_update, make_bare_loop  # noqa: E402  (benchmarks/ is on sys.path)
 
 from torchrl_nsd import NSDConfig, make_nsd_trainer
 
@@ -188,25 +188,9 @@ def bare_iterations(reps: int, parts: dict | None = None, cpu: list | None = Non
 def bare_split_iteration(net, log_std, opt, gamma=0.99) -> dict[str, float]:
     """``bare_gpomdp_iteration`` (benchmarks/bench_detection.py), timed in its two halves."""
     t0 = time.perf_counter()
-    th = torch.rand(N) * 2 * torch.pi - torch.pi
-    thdot = torch.rand(N) * 2 - 1
-    obs, acts, rews = [], [], []
-    with torch.no_grad():
-        for _ in range(T):
-            o = torch.stack([th.cos(), th.sin(), thdot], -1)
-            a = net(o) + log_std.exp() * torch.randn(N, 1)
-            th, thdot, r = _pendulum_step(th, thdot, a.squeeze(-1))
-            obs.append(o), acts.append(a), rews.append(r)
-    obs, acts, rews = torch.stack(obs, 1), torch.stack(acts, 1), torch.stack(rews, 1)
+    batch = bare_rollout(net, log_std)
     t1 = time.perf_counter()
-    logp = torch.distributions.Normal(net(obs), log_std.exp()).log_prob(acts).sum(-1)
-    x = rews * gamma ** torch.arange(T)
-    x = x - x.mean(0)
-    togo = x.flip(-1).cumsum(-1).flip(-1)
-    loss = -(logp * togo).sum(-1).mean()
-    opt.zero_grad()
-    loss.backward()
-    opt.step()
+    bare_update(net, log_std, opt, batch, gamma)
     return {"rollout": t1 - t0, "optim": time.perf_counter() - t1}
 
 
