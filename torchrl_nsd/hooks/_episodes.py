@@ -108,6 +108,14 @@ class _EpisodeHook(TrainerHookBase):
         current = getattr(self.adaptation, "current_lr", None)
         return current() if callable(current) else None
 
+    def _load_adaptation(self, state_dict: dict) -> None:
+        """The adaptation's checkpointed state, then its learning rate set to the restored phase."""
+        if "adaptation" in state_dict and callable(getattr(self.adaptation, "load_state_dict", None)):
+            self.adaptation.load_state_dict(state_dict["adaptation"])
+        restore = getattr(self.adaptation, "restore", None)
+        if callable(restore):  # the learning rate follows the restored phase
+            restore(self.schedule.phase)
+
     def _register(self, trainer, name: str, params) -> None:
         """Bind the adaptation to the trainer's optimizer if unbound; append at ``"pre_steps_log"``."""
         if getattr(self.adaptation, "bound", True) is False:

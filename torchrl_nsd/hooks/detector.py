@@ -337,8 +337,4 @@ class NonStationarityDetector(_EpisodeHook):
         self.generator.set_state(state_dict["generator"])
         if "assembler" in state_dict:  # absent from checkpoints written before episodes were assembled
             self.assembler.load_state_dict(state_dict["assembler"])
-        if "adaptation" in state_dict and callable(getattr(self.adaptation, "load_state_dict", None)):
-            self.adaptation.load_state_dict(state_dict["adaptation"])
-        restore = getattr(self.adaptation, "restore", None)
-        if callable(restore):  # the learning rate follows the restored phase
-            restore(self.schedule.phase)
+        self._load_adaptation(state_dict)

@@ -218,8 +218,4 @@ class StreamingChangeDetector(_EpisodeHook):
     def load_state_dict(self, state_dict: dict) -> None:
         self.schedule.load_state_dict(state_dict["schedule"])
         self.assembler.load_state_dict(state_dict["assembler"])
-        if "adaptation" in state_dict and callable(getattr(self.adaptation, "load_state_dict", None)):
-            self.adaptation.load_state_dict(state_dict["adaptation"])
-        restore = getattr(self.adaptation, "restore", None)
-        if callable(restore):  # the learning rate follows the restored phase
-            restore(self.schedule.phase)
+        self._load_adaptation(state_dict)
