@@ -66,10 +66,10 @@ from ..collectors._policy import _PolicyPlan
 from ..collectors.rollout import BatchDrift, rollout_steps, split_env
 from ..detection.batch_comparison import change_test_from_distributions
 from ..detection.schedule import NSDSchedule
+from ..envs.tasks import TASKS
 from ..estimators import PerDecisionISEstimator
 from ..objectives.gpomdp import gpomdp_surrogate
 from .result import RunResult
-from ..envs.tasks import TASKS
 from .trainer import NSDConfig, baseline_lr_scheduler, drift_schedule, make_env, make_policy, schedule_kwargs
 
 __all__ = ["SeedBatchedRunner"]
