@@ -33,7 +33,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_nsd.detection import bootstrap_mean_test, optimal_target_gaussian
-from torchrl_nsd.detection.batch_comparison import _target_log_prob  # what change_test uses
+from torchrl_nsd.detection.change_tests.nsd_rl import _target_log_prob  # what change_test uses
 from torchrl_nsd.estimators import PerDecisionISEstimator
 
 N, T, B = 100, 200, 1000

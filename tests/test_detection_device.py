@@ -47,7 +47,7 @@ from torchrl_nsd.detection import (
 )
 from torchrl_nsd.detection import bootstrap as bootstrap_module
 from torchrl_nsd.detection import target_policy as target_policy_module
-from torchrl_nsd.detection.batch_comparison import change_test_from_distributions
+from torchrl_nsd.detection.change_tests.nsd_rl import change_test_from_distributions
 from torchrl_nsd.estimators import EpisodeAssembler, PerDecisionISEstimator
 
 B = 200  # bootstrap resamples

@@ -36,7 +36,7 @@ from torchrl_nsd.detection import (
     optimal_target_gaussian,
     policy_distribution_params,
 )
-from torchrl_nsd.detection.batch_comparison import change_test_from_distributions
+from torchrl_nsd.detection.change_tests.nsd_rl import change_test_from_distributions
 from torchrl_nsd.estimators import PerDecisionISEstimator
 
 N, T, OBS, ACT = 24, 6, 3, 2
@@ -203,7 +203,7 @@ class TestIdenticalParameters:
 
     def test_bitwise_target_log_prob_in_float64(self, clone_params):
         """The target log-prob of π_μ = π_b is the stored behaviour log-prob, bit for bit."""
-        from torchrl_nsd.detection.batch_comparison import _target_log_prob
+        from torchrl_nsd.detection.change_tests.nsd_rl import _target_log_prob
 
         net = _net()
         actor = _actor(net, TanhNormal, {"low": -2.0, "high": 3.0})

@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["batch_mean_return", "batch_returns", "first_episode_mask", "mean_return", "trajectory_returns", "valid_step_mask"]
+__all__ = ["batch_mean_return", "episode_returns", "first_episode_mask", "mean_return", "trajectory_returns", "valid_step_mask"]
 
 
 def _squeeze_trailing(x: torch.Tensor, batch_ndim: int) -> torch.Tensor:
@@ -57,13 +57,13 @@ def valid_step_mask(
     """Mask of the steps that belong to the first episode of each row of ``td``.
 
     Combines :func:`first_episode_mask` of ``td[done_key]`` with ``td[mask_key]`` when
-    that entry exists. The result has shape ``td.batch_size``.
+    that entry exists (``mask_key=None``: no such mask). The result has shape ``td.batch_size``.
     """
     if td.batch_dims < 1:
         raise ValueError("expected a tensordict with a time dimension, got batch_size=[]")
     done = _squeeze_trailing(td.get(done_key), td.batch_dims)
     mask = first_episode_mask(done)
-    extra = td.get(mask_key, None)
+    extra = None if mask_key is None else td.get(mask_key, None)
     if extra is not None:
         mask = mask & _squeeze_trailing(extra, td.batch_dims).to(torch.bool)
     return mask
@@ -93,15 +93,53 @@ def mean_return(reward: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return trajectory_returns(reward, mask).mean(-1)
 
 
-def batch_returns(
+def episode_returns(
     td: TensorDictBase,
     reward_key=("next", "reward"),
     done_key=("next", "done"),
     mask_key=("collector", "mask"),
+    *,
+    dtype: torch.dtype | None = None,
 ) -> torch.Tensor:
-    """:func:`trajectory_returns` of an ``[N, T]`` batch over each row's first episode; raises on NaN/inf there."""
+    """Undiscounted return of the first episode of each row of a ``[..., N, T]`` batch.
+
+    The one per-trajectory return of the library: :func:`trajectory_returns` over
+    :func:`valid_step_mask` (steps after a row's first ``done`` and steps where ``mask_key`` is
+    False are padding and count as zero; a row with no valid step has return 0).
+
+    Args:
+        td: batch with rewards and dones (trailing singleton dimensions allowed).
+        reward_key: where the rewards are stored.
+        done_key: where the done flags are stored.
+        mask_key: optional validity mask (used when present).
+        dtype: the dtype the rewards are summed in (e.g. ``torch.float64``); ``None``: theirs.
+
+    Returns:
+        A tensor of shape ``td.batch_size[:-1]``.
+
+    Raises:
+        KeyError: ``reward_key`` or ``done_key`` is missing.
+        ValueError: a reward is NaN or inf at a valid step.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"next": {"reward": torch.tensor([[1.0, 2.0, 4.0], [1.0, 1.0, 1.0]]),
+        ...                           "done": torch.tensor([[False, True, False], [False, False, True]])}},
+        ...                 batch_size=[2, 3])
+        >>> episode_returns(td, dtype=torch.float64)
+        tensor([3., 3.], dtype=torch.float64)
+    """
+    if not isinstance(td, TensorDictBase):
+        raise ValueError(f"expected a TensorDict, got {type(td).__name__}")
+    reward = td.get(reward_key, None)
+    if reward is None:
+        raise KeyError(f"reward_key {reward_key!r} not found in the tensordict")
+    if td.get(done_key, None) is None:
+        raise KeyError(f"done_key {done_key!r} not found in the tensordict")
     mask = valid_step_mask(td, done_key, mask_key)
-    reward = _squeeze_trailing(td.get(reward_key), td.batch_dims)
+    reward = _squeeze_trailing(reward, td.batch_dims)
+    if dtype is not None:
+        reward = reward.to(dtype)
     if not bool(torch.isfinite(reward[mask]).all()):
         raise ValueError(
             f"the batch's {reward_key!r} holds NaN or inf values in valid steps (a broken env?); "
@@ -117,4 +155,4 @@ def batch_mean_return(
     mask_key=("collector", "mask"),
 ) -> float:
     """:func:`mean_return` of an ``[N, T]`` batch over each row's first episode; raises on NaN/inf there."""
-    return float(batch_returns(td, reward_key, done_key, mask_key).mean(-1))
+    return float(episode_returns(td, reward_key, done_key, mask_key).mean(-1))

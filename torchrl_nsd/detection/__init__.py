@@ -9,8 +9,8 @@ categorical: :func:`check_supported_policy`).
 """
 from __future__ import annotations
 
-from .batch_comparison import ChangeTestResult, change_test
-from .change_tests import CHANGE_TESTS, resolve_change_test, returns_test
+from .._trajectories import episode_returns
+from .change_tests import CHANGE_TESTS, ChangeTestResult, change_test, resolve_change_test, returns_change_test
 from .policy_support import (
     SquashingBijection,
     SupportedPolicy,
@@ -20,40 +20,38 @@ from .policy_support import (
 from .bootstrap import BootstrapTestResult, bootstrap_mean_test, welch_statistic
 from .cusum import WindowedCUSUM, arl0, expected_delay, threshold_for_arl0
 from .schedule import MIN_EFFECTIVE_SAMPLE_SIZE, NSDSchedule
-from .returns_test import episode_returns, returns_change_test
 from .streaming import ADWINDetector, CalibrationResult, PageHinkleyDetector, StreamingDetector
 from .streaming_schedule import StreamingSchedule
 from .renyi import log_d2_categorical, log_d2_gaussian
 from .target_policy import optimal_target_categorical, optimal_target_gaussian
 
 __all__ = [
-    "CHANGE_TESTS",
-    "resolve_change_test",
-    "returns_test",
     "ADWINDetector",
+    "BootstrapTestResult",
+    "CHANGE_TESTS",
     "CalibrationResult",
-    "PageHinkleyDetector",
-    "StreamingDetector",
-    "StreamingSchedule",
-    "episode_returns",
-    "returns_change_test",
+    "ChangeTestResult",
     "MIN_EFFECTIVE_SAMPLE_SIZE",
     "NSDSchedule",
-    "BootstrapTestResult",
-    "ChangeTestResult",
-    "change_test",
-    "check_supported_policy",
-    "policy_distribution_params",
+    "PageHinkleyDetector",
     "SquashingBijection",
+    "StreamingDetector",
+    "StreamingSchedule",
     "SupportedPolicy",
     "WindowedCUSUM",
     "arl0",
     "bootstrap_mean_test",
+    "change_test",
+    "check_supported_policy",
+    "episode_returns",
     "expected_delay",
     "log_d2_categorical",
     "log_d2_gaussian",
     "optimal_target_categorical",
     "optimal_target_gaussian",
+    "policy_distribution_params",
+    "resolve_change_test",
+    "returns_change_test",
     "threshold_for_arl0",
     "welch_statistic",
 ]

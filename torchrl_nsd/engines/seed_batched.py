@@ -64,7 +64,7 @@ from .._validation import check_device, check_seed
 from ..adaptation import OptimizerReset
 from ..collectors._policy import _PolicyPlan
 from ..collectors.rollout import BatchDrift, rollout_steps, split_env
-from ..detection.batch_comparison import change_test_from_distributions
+from ..detection.change_tests import change_test_from_distributions
 from ..detection.schedule import NSDSchedule
 from ..envs.tasks import TASKS
 from ..estimators import PerDecisionISEstimator

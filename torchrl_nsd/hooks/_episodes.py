@@ -12,7 +12,7 @@ import warnings
 from tensordict import TensorDictBase
 from torchrl.trainers import TrainerHookBase
 
-from .._trajectories import batch_returns
+from .._trajectories import episode_returns
 from .._validation import check_bool, check_choice, check_positive_int
 from ..estimators import EpisodeAssembler
 
@@ -84,7 +84,7 @@ class _EpisodeHook(TrainerHookBase):
         if not int(episodes.batch_size[0]):
             return None
         try:
-            return batch_returns(episodes, reward_key, done_key, mask_key)
+            return episode_returns(episodes, reward_key, done_key, mask_key)
         except ValueError as err:
             raise ValueError(f"{self._label} iteration {self.iteration}: {err}") from None
 

@@ -37,7 +37,7 @@ from tensordict import TensorDict
 
 from ..._trajectories import trajectory_returns
 from ...adaptation import ShrinkAndPerturb
-from ...detection.returns_test import returns_change_test
+from ...detection.change_tests import returns_change_test
 from ...detection.schedule import NSDSchedule
 from ...detection.streaming_schedule import StreamingSchedule
 from ...engines.trainer import schedule_kwargs

@@ -1,4 +1,4 @@
-"""The plain test on the returns (torchrl_nsd/detection/returns_test.py) against hand-summed returns."""
+"""The plain test on the returns (torchrl_nsd/detection/change_tests/returns.py) against hand-summed returns."""
 from __future__ import annotations
 
 import math
@@ -7,9 +7,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_nsd.detection.batch_comparison import BatchedChangeTestResult, ChangeTestResult
+from torchrl_nsd.detection.change_tests.nsd_rl import BatchedChangeTestResult, ChangeTestResult
 from torchrl_nsd.detection.bootstrap import bootstrap_mean_test
-from torchrl_nsd.detection.returns_test import episode_returns, returns_change_test
+from torchrl_nsd.detection import episode_returns, returns_change_test
 
 stats = pytest.importorskip("scipy.stats")
 

@@ -15,57 +15,21 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-from .._trajectories import trajectory_returns, valid_step_mask
-from .._validation import check_choice, check_key, check_positive_int, check_probability
-from .batch_comparison import BatchedChangeTestResult, ChangeTestResult
-from .bootstrap import bootstrap_mean_test, welch_statistic
+from ..._trajectories import episode_returns
+from ..._validation import check_choice, check_key, check_positive_int, check_probability
+from ..bootstrap import bootstrap_mean_test, welch_statistic
+from .nsd_rl import BatchedChangeTestResult, ChangeTestResult
 
-__all__ = ["episode_returns", "returns_change_test"]
+__all__ = ["returns_change_test"]
 
 _METHODS = ("bootstrap", "welch")
 
 
-def episode_returns(
-    td: TensorDictBase, *, reward_key=("next", "reward"), done_key=("next", "done"),
-    mask_key=("collector", "mask"),
-) -> torch.Tensor:
-    """Undiscounted return of the first episode of each row of a ``[..., N, T]`` batch.
-
-    Args:
-        td: batch with rewards and dones (trailing singleton dimensions allowed).
-        reward_key: where the rewards are stored.
-        done_key: where the done flags are stored.
-        mask_key: optional validity mask (used when present).
-
-    Returns:
-        A float64 tensor of shape ``td.batch_size[:-1]``. A row whose every step is masked
-        out has return 0 (as in the per-decision IS estimator).
-
-    >>> from tensordict import TensorDict
-    >>> td = TensorDict({"next": {"reward": torch.tensor([[1.0, 2.0, 4.0], [1.0, 1.0, 1.0]]),
-    ...                           "done": torch.tensor([[False, True, False], [False, False, True]])}},
-    ...                 batch_size=[2, 3])
-    >>> episode_returns(td)
-    tensor([3., 3.], dtype=torch.float64)
-    """
-    if not isinstance(td, TensorDictBase):
-        raise ValueError(f"expected a TensorDict, got {type(td).__name__}")
-    if td.batch_dims < 2:
+def _float64_returns(td: TensorDictBase, keys: list) -> torch.Tensor:
+    """:func:`~torchrl_nsd._trajectories.episode_returns` of a ``[..., N, T]`` batch, summed in float64."""
+    if isinstance(td, TensorDictBase) and td.batch_dims < 2:
         raise ValueError(f"expected a batch of shape [..., N, T], got batch_size={list(td.batch_size)}")
-    reward = td.get(check_key("reward_key", reward_key), None)
-    if reward is None:
-        raise KeyError(f"reward_key {reward_key!r} not found in the tensordict")
-    if td.get(check_key("done_key", done_key), None) is None:
-        raise KeyError(f"done_key {done_key!r} not found in the tensordict")
-    while reward.ndim > td.batch_dims:
-        if reward.shape[-1] != 1:
-            raise ValueError(f"reward must have shape {list(td.batch_size)} (or a trailing 1), got {list(reward.shape)}")
-        reward = reward.squeeze(-1)
-    valid = valid_step_mask(td, done_key, check_key("mask_key", mask_key))
-    returns = trajectory_returns(reward.to(torch.float64), valid)
-    if not bool(returns.isfinite().all()):
-        raise ValueError(f"entry {reward_key!r} contains NaN or inf values in valid steps")
-    return returns
+    return episode_returns(td, *keys, dtype=torch.float64)
 
 
 def _welch(new: torch.Tensor, old: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -127,7 +91,7 @@ def returns_change_test(
 
     Returns:
         A :class:`~torchrl_nsd.detection.ChangeTestResult` for ``[N, T]`` batches, a
-        :class:`~torchrl_nsd.detection.batch_comparison.BatchedChangeTestResult` (tensors of
+        :class:`~torchrl_nsd.detection.change_tests.BatchedChangeTestResult` (tensors of
         the leading shape) otherwise. ``estimate_*`` are the mean returns; ``ess_*`` are the
         numbers of trajectories ``N`` and ``N'`` (no importance weights).
 
@@ -146,9 +110,9 @@ def returns_change_test(
     alpha = check_probability("alpha", alpha)
     num_resamples = check_positive_int("num_resamples", num_resamples)
     check_choice("method", method, _METHODS)
-    keys = {"reward_key": reward_key, "done_key": done_key, "mask_key": mask_key}
-    new = episode_returns(batch_new, **keys)
-    old = episode_returns(batch_old, **keys)
+    keys = [check_key(name, key) for name, key in (("reward_key", reward_key), ("done_key", done_key),
+                                                   ("mask_key", mask_key))]
+    new, old = (_float64_returns(td, keys) for td in (batch_new, batch_old))
     if new.shape[:-1] != old.shape[:-1]:
         raise ValueError(
             "batch_new and batch_old must have the same leading dimensions, got batch sizes "

@@ -1,4 +1,4 @@
-"""change_test (detection/batch_comparison.py) at the edges of its numerics.
+"""change_test (detection/change_tests/nsd_rl.py) at the edges of its numerics.
 
 ``TestNumerics``: identical, nearly deterministic and very distant policies, episodes of
 different lengths and broken (NaN/inf) rewards either work or raise a clear ValueError; the

@@ -1,4 +1,4 @@
-"""The two-batch test Te of Eq. 10 on RL data: π_μ per state, PDIS, bootstrap.
+"""NSD-RL's change test: the two-batch test Te of Eq. 10 on RL data (π_μ per state, PDIS, bootstrap).
 
 Given the batch ``D_i`` collected by π_{θ_i} and the batch ``D_{i−k}`` collected by
 π_{θ_{i−k}}, :func:`change_test`
@@ -20,17 +20,16 @@ import torch
 from tensordict import TensorDictBase
 from torch import distributions as D
 
-from .._trajectories import valid_step_mask
-from .bootstrap import bootstrap_mean_test
-from .policy_support import check_same_bijection, policy_distribution_params
-from .target_policy import optimal_target_categorical, optimal_target_gaussian
+from ..._trajectories import valid_step_mask
+from ..bootstrap import bootstrap_mean_test
+from ..policy_support import check_same_bijection, policy_distribution_params
+from ..target_policy import optimal_target_categorical, optimal_target_gaussian
 
 __all__ = [
     "BatchedChangeTestResult",
     "ChangeTestResult",
     "change_test",
     "change_test_from_distributions",
-    "policy_distribution_params",
 ]
 
 
