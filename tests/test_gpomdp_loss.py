@@ -163,6 +163,26 @@ class TestAnalyticGradient:
         torch.testing.assert_close(out2["loss_objective"], out["loss_objective"])
         assert out["mean_episode_length"] == (5 + 2 + 3 + 5) / 4
 
+    def test_loss_mask_key_is_honoured(self):
+        # TorchRL's LossModule.loss_mask_key picks the padding mask; oracle: the hand-written G(PO)MDP
+        weight = torch.tensor([0.3, -0.5], dtype=torch.float64)
+        obs, action, reward, done = _random_batch(n=4, t=5)
+        mask = torch.ones(4, 5, 1, dtype=torch.bool)
+        mask[2, 3:] = False
+        mask[0, 4:] = False
+        actor, net = _linear_gaussian_actor(weight)
+        masked = _hand_gpomdp(weight, obs, action, reward, done, 0.95, "average", mask=mask)
+        unmasked = _hand_gpomdp(weight, obs, action, reward, done, 0.95, "average")
+        assert not torch.allclose(masked, unmasked)  # the mask matters
+        own = _batch(obs, action, reward, done)
+        own["my", "valid"] = mask
+        loss = GPOMDPLoss(actor, gamma=0.95)
+        torch.testing.assert_close(_loss_grad(loss, own, net)[0], unmasked)  # "auto" does not look there
+        loss.loss_mask_key = ("my", "valid")
+        torch.testing.assert_close(_loss_grad(loss, own, net)[0], masked)
+        loss.loss_mask_key = None  # no mask at all, even TorchRL's own
+        torch.testing.assert_close(_loss_grad(loss, _batch(obs, action, reward, done, mask), net)[0], unmasked)
+
     def test_non_functional_and_scheduled_gamma(self):
         weight = torch.tensor([0.3, -0.5], dtype=torch.float64)
         obs, action, reward, done = _random_batch()
@@ -337,7 +357,8 @@ class TestKeysAndErrors:
         renamed["next", "my_done"] = renamed.pop(("next", "done"))
         renamed["my_action"] = renamed.pop("action")
         loss = GPOMDPLoss(actor)
-        loss.set_keys(reward=("next", "my_reward"), done=("next", "my_done"), action="my_action")
+        # TorchRL's leaf-name semantics (ReinforceLoss): reward and done are read under "next"
+        loss.set_keys(reward="my_reward", done="my_done", action="my_action")
         assert {("next", "my_reward"), ("next", "my_done"), "my_action"} <= set(loss.in_keys)
         out = loss(renamed)
         torch.testing.assert_close(out["loss_objective"], ref["loss_objective"])

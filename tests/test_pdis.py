@@ -169,20 +169,38 @@ class TestKeys:
         td = TensorDict({
             "agent": {"target_lp": base["target_log_prob"]},
             "blp": base["action_log_prob"],
-            "r": base["next", "reward"].squeeze(-1),
-            "d": base["next", "done"],
+            "next": {"r": base["next", "reward"].squeeze(-1), "agent": {"d": base["next", "done"]}},
             "m": {"ask": base["collector", "mask"]},
         }, batch_size=[2, 3])
-        est = PerDecisionISEstimator(
-            target_log_prob_key=("agent", "target_lp"), behaviour_log_prob_key="blp",
-            reward_key="r", done_key="d", mask_key=("m", "ask"),
-            out_key=("stats", "pdis"), log_weight_key="lw",
-        )
-        assert est.in_keys == [("agent", "target_lp"), "blp", "r", "d"]
+        est = PerDecisionISEstimator()
+        # TorchRL's leaf-name semantics: reward and done are read under "next"
+        est.set_keys(target_log_prob=("agent", "target_lp"), sample_log_prob="blp", reward="r",
+                     done=("agent", "d"), mask=("m", "ask"), pdis_return=("stats", "pdis"), log_weight="lw")
+        assert est.in_keys == [("agent", "target_lp"), "blp", ("next", "r"), ("next", "agent", "d")]
         assert est.out_keys == [("stats", "pdis"), "lw"]
+        assert (est.reward_key, est.done_key, est.mask_key) == (("next", "r"), ("next", "agent", "d"), ("m", "ask"))
         out = est(td)
         torch.testing.assert_close(out["stats", "pdis"], torch.tensor([4.0, 2.5], dtype=torch.float64))
         assert "lw" in out.keys()
+        # the full-key constructor arguments are the same keys
+        old_style = PerDecisionISEstimator(
+            target_log_prob_key=("agent", "target_lp"), behaviour_log_prob_key="blp",
+            reward_key=("next", "r"), done_key=("next", "agent", "d"), mask_key=("m", "ask"),
+            out_key=("stats", "pdis"), log_weight_key="lw",
+        )
+        assert old_style.tensor_keys == est.tensor_keys
+        est.set_keys(reward=None)  # back to the default
+        assert est.reward_key == ("next", "reward")
+
+    def test_set_keys_refuses_unknown_names_and_clashes(self):
+        est = PerDecisionISEstimator()
+        with pytest.raises(ValueError, match="not an accepted"):
+            est.set_keys(advantage="adv")
+        with pytest.raises(ValueError, match="clash"):
+            est.set_keys(mask=("next", "reward", "x"))
+        assert est.mask_key == ("collector", "mask")  # a refused set_keys changes nothing
+        with pytest.raises(ValueError, match="under 'next'"):
+            PerDecisionISEstimator(reward_key="r")  # a root key cannot be a next-step entry
 
     def test_default_keys(self):
         est = PerDecisionISEstimator()

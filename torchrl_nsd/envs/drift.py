@@ -25,7 +25,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.data import Composite, TensorSpec, Unbounded
 from torchrl.envs import EnvBase
-from torchrl.envs.transforms import Compose, Transform
+from torchrl.envs.transforms import Transform
 from torchrl.trainers import TrainerHookBase
 
 from torchrl_nsd._validation import check_choice, check_key, check_positive_int
@@ -85,14 +85,10 @@ def _widen(spec: TensorSpec) -> TensorSpec:
 
 def _attached_env(transform: Transform) -> EnvBase | None:
     """The env a transform is attached to (through Compose chains), or None if detached."""
-    node = transform
-    while True:
-        ref = node.__dict__.get("_container")
-        node = ref() if ref is not None else None
-        if node is None or isinstance(node, EnvBase):
-            return node
-        if not isinstance(node, Compose):
-            return None
+    try:
+        return transform.container  # torchrl walks the Compose chain
+    except (AttributeError, ValueError):  # never attached, or inside a detached Compose
+        return None
 
 
 class DriftTransform(Transform):
@@ -131,6 +127,11 @@ class DriftTransform(Transform):
     transform on the *outer* env of a batched env,
     ``TransformedEnv(SerialEnv(n, make_env), DriftTransform(...))``, so that one clock
     drives all sub-envs (an ``"iteration"`` clock inside a batched-env worker is refused).
+
+    Keys follow TorchRL's convention for transforms: the drifted entries are the transform's
+    ``in_keys`` (its ``out_keys`` are the same entries and ``drift_key``), as for
+    :class:`~torchrl.envs.transforms.ObservationNorm`; losses and estimators use
+    ``_AcceptedKeys`` + ``set_keys`` instead.
 
     Offline use: ``transform(td)`` (``forward``, e.g. as a replay-buffer transform)
     adds the drift at the current clock, without advancing it, to every ``in_keys``

@@ -63,10 +63,13 @@ from __future__ import annotations
 import functools
 import logging
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
 
+from .._keys import KeyedMixin
 from .._validation import check_bool, check_key
 
 __all__ = ["EpisodeAssembler"]
@@ -96,19 +99,20 @@ def _decode_key(value):
     return ("row", int(ident)) if kind == "row" else int(ident)
 
 
-class EpisodeAssembler:
+class EpisodeAssembler(KeyedMixin):
     """Accumulates per-env fragments across collector batches; emits the completed episodes.
+
+    The entries it reads are renamed with :meth:`set_keys`, as in TorchRL's losses (see
+    :class:`_AcceptedKeys`; ``done`` is a leaf name read under ``"next"``).
 
     Args:
         keys: the entries to keep (nested keys); ``None`` keeps all of them. The entries this
             assembler reads (done, mask, trajectory ids, step count) need not be listed.
-        done_key: the end-of-episode flag.
-        traj_key: trajectory ids (written by torchrl's collectors); optional in the batch.
-        mask_key: validity mask of padded batches (``trajs_per_batch``), optional in the batch;
-            the emitted batch carries its own mask there.
-        step_count_key: the per-step counter (0 at an episode's first step), optional.
         first_batch_starts_episodes: whether a fragment seen first, at the top of a row, with no
             step count to tell, starts an episode (see the module docstring).
+        done_key, traj_key, mask_key, step_count_key: full nested keys, kept for compatibility:
+            ``done_key=("next", "d")`` is ``set_keys(done="d")``. ``None`` (the default) keeps
+            :class:`_AcceptedKeys`'s.
 
     Calling the assembler on a batch returns the episodes completed in it, a ``[n_episodes,
     T_max]`` TensorDict (``[0, 0]`` when none), and sets :attr:`rows_are_episodes`: True when
@@ -120,21 +124,43 @@ class EpisodeAssembler:
     :meth:`state_dict` / :meth:`load_state_dict`.
     """
 
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys, set with ``set_keys(name=key)``.
+
+        Attributes:
+            done (NestedKey): leaf name of the end-of-episode flag, read under ``"next"``.
+                Defaults to ``"done"``.
+            traj_ids (NestedKey): trajectory ids (written by torchrl's collectors); optional in
+                the batch. Defaults to ``("collector", "traj_ids")``.
+            mask (NestedKey): validity mask of padded batches (``trajs_per_batch``), optional in
+                the batch; the emitted batch carries its own mask there. Defaults to
+                ``("collector", "mask")``.
+            step_count (NestedKey): the per-step counter (0 at an episode's first step),
+                optional. Defaults to ``"step_count"``.
+        """
+
+        done: NestedKey = "done"
+        traj_ids: NestedKey = ("collector", "traj_ids")
+        mask: NestedKey = ("collector", "mask")
+        step_count: NestedKey = "step_count"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    _next_keys = frozenset({"done"})
+
     def __init__(
         self,
         *,
         keys: Sequence | None = None,
-        done_key=("next", "done"),
-        traj_key=("collector", "traj_ids"),
-        mask_key=("collector", "mask"),
-        step_count_key="step_count",
+        done_key=None,
+        traj_key=None,
+        mask_key=None,
+        step_count_key=None,
         first_batch_starts_episodes: bool = True,
     ) -> None:
         self.keys = None if keys is None else [check_key("keys", k) for k in keys]
-        self.done_key = check_key("done_key", done_key)
-        self.traj_key = check_key("traj_key", traj_key)
-        self.mask_key = check_key("mask_key", mask_key)
-        self.step_count_key = check_key("step_count_key", step_count_key)
+        self._set_full_keys(done=done_key, traj_ids=traj_key, mask=mask_key, step_count=step_count_key)
         self.first_batch_starts_episodes = check_bool("first_batch_starts_episodes", first_batch_starts_episodes)
         self.batches_seen = 0
         self.num_dropped = 0  # steps dropped: fragments of episodes whose start was not seen
@@ -144,6 +170,26 @@ class EpisodeAssembler:
         self._pool: TensorDictBase | None = None
         self._pending: dict = {}
         self._orphans: set = set()
+
+    @property
+    def done_key(self) -> NestedKey:
+        """Full key of the end-of-episode flag, ``("next", tensor_keys.done)``."""
+        return self.key("done")
+
+    @property
+    def traj_key(self) -> NestedKey:
+        """Full key of the trajectory ids."""
+        return self.key("traj_ids")
+
+    @property
+    def mask_key(self) -> NestedKey:
+        """Full key of the validity mask read, and written into the emitted batch."""
+        return self.key("mask")
+
+    @property
+    def step_count_key(self) -> NestedKey:
+        """Full key of the per-step counter."""
+        return self.key("step_count")
 
     @property
     def num_pending(self) -> int:

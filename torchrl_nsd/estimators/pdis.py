@@ -11,12 +11,15 @@ the whole return by the full-trajectory ratio.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
 
+from torchrl_nsd._keys import KeyedMixin
 from torchrl_nsd._trajectories import valid_step_mask
-from torchrl_nsd._validation import check_key
 
 __all__ = ["PerDecisionISEstimator"]
 
@@ -54,7 +57,7 @@ def _weighted_sum(cum: torch.Tensor, reward: torch.Tensor) -> torch.Tensor:
     return total.sign() * total.abs().log_().add_(top.squeeze(-1)).exp_()
 
 
-class PerDecisionISEstimator(TensorDictModuleBase):
+class PerDecisionISEstimator(KeyedMixin, TensorDictModuleBase):
     """Per-decision IS estimate of a target policy's undiscounted return (Eq. 5-7).
 
     Reads a ``[..., n_traj, T]`` batch in the layout of :mod:`torchrl_nsd._trajectories`
@@ -65,15 +68,14 @@ class PerDecisionISEstimator(TensorDictModuleBase):
     ``inf`` only when the PDIS value itself overflows, never NaN. A target log-prob of
     ``-inf`` (an action the target never takes) is allowed and gives weight 0.
 
-    Args:
-        target_log_prob_key: per-step ``log π_target(a_t|s_t)``.
-        behaviour_log_prob_key: per-step ``log π_b(a_t|s_t)``; TorchRL collectors store it
-            as ``"action_log_prob"`` with ``ProbabilisticActor(return_log_prob=True)``.
-        reward_key: per-step reward (a trailing singleton dim is allowed).
-        done_key: done flags, used to find the end of each row's first episode.
-        mask_key: optional validity mask (used when present).
-        out_key: output entry holding the per-trajectory PDIS value.
-        log_weight_key: output entry holding the log full-trajectory weight.
+    The entries read and written are renamed with :meth:`set_keys`, as in TorchRL's losses
+    (see :class:`_AcceptedKeys`; ``reward`` and ``done`` are leaf names read under ``"next"``).
+    :attr:`reward_key`, :attr:`done_key`, ... are the full keys in use.
+
+    Keyword Args:
+        target_log_prob_key, behaviour_log_prob_key, reward_key, done_key, mask_key, out_key,
+        log_weight_key: full nested keys, kept for compatibility: ``reward_key=("next", "r")``
+            is ``set_keys(reward="r")``. ``None`` (the default) keeps :class:`_AcceptedKeys`'s.
 
     Examples:
         >>> import torch
@@ -89,56 +91,116 @@ class PerDecisionISEstimator(TensorDictModuleBase):
         tensor([3.])
         >>> est.estimate(td)
         tensor(3.)
+        >>> td["next", "r"] = td["next"].pop("reward")
+        >>> est.set_keys(reward="r")
+        >>> est.reward_key, est(td)["pdis_return"]
+        (('next', 'r'), tensor([3.]))
     """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys, set with ``set_keys(name=key)``.
+
+        Attributes:
+            target_log_prob (NestedKey): per-step ``log π_target(a_t|s_t)``. Defaults to
+                ``"target_log_prob"``.
+            sample_log_prob (NestedKey): per-step behaviour ``log π_b(a_t|s_t)``; TorchRL
+                collectors store it as ``"action_log_prob"`` with
+                ``ProbabilisticActor(return_log_prob=True)`` (TorchRL's losses' name for it).
+                Defaults to ``"action_log_prob"``.
+            reward (NestedKey): leaf name of the per-step reward, read under ``"next"`` (a
+                trailing singleton dim is allowed). Defaults to ``"reward"``.
+            done (NestedKey): leaf name of the done flags, read under ``"next"``: the end of each
+                row's first episode. Defaults to ``"done"``.
+            mask (NestedKey): optional validity mask (used when present). Defaults to
+                ``("collector", "mask")``.
+            pdis_return (NestedKey): output entry holding the per-trajectory PDIS value.
+                Defaults to ``"pdis_return"``.
+            log_weight (NestedKey): output entry holding the log full-trajectory weight.
+                Defaults to ``"log_weight"``.
+        """
+
+        target_log_prob: NestedKey = "target_log_prob"
+        sample_log_prob: NestedKey = "action_log_prob"
+        reward: NestedKey = "reward"
+        done: NestedKey = "done"
+        mask: NestedKey = ("collector", "mask")
+        pdis_return: NestedKey = "pdis_return"
+        log_weight: NestedKey = "log_weight"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    _next_keys = frozenset({"reward", "done"})
+    _inputs_names = ("target_log_prob", "sample_log_prob", "reward", "done", "mask")
 
     def __init__(
         self,
         *,
-        target_log_prob_key="target_log_prob",
-        behaviour_log_prob_key="action_log_prob",
-        reward_key=("next", "reward"),
-        done_key=("next", "done"),
-        mask_key=("collector", "mask"),
-        out_key="pdis_return",
-        log_weight_key="log_weight",
+        target_log_prob_key=None,
+        behaviour_log_prob_key=None,
+        reward_key=None,
+        done_key=None,
+        mask_key=None,
+        out_key=None,
+        log_weight_key=None,
     ) -> None:
         super().__init__()
-        names = {
-            "target_log_prob_key": target_log_prob_key,
-            "behaviour_log_prob_key": behaviour_log_prob_key,
-            "reward_key": reward_key,
-            "done_key": done_key,
-            "mask_key": mask_key,
-            "out_key": out_key,
-            "log_weight_key": log_weight_key,
-        }
-        keys = {name: check_key(name, key) for name, key in names.items()}
-        inputs = ("target_log_prob_key", "behaviour_log_prob_key", "reward_key", "done_key", "mask_key")
-        for group in (inputs, ("out_key", "log_weight_key")):
+        self._keys_changed()
+        self._set_full_keys(
+            target_log_prob=target_log_prob_key, sample_log_prob=behaviour_log_prob_key, reward=reward_key,
+            done=done_key, mask=mask_key, pdis_return=out_key, log_weight=log_weight_key,
+        )
+
+    def _keys_changed(self) -> None:
+        keys = {name: self.key(name) for name in (*self._inputs_names, "pdis_return", "log_weight")}
+        for group in (self._inputs_names, ("pdis_return", "log_weight")):
             for i, a in enumerate(group):
                 for b in group[i + 1 :]:
                     ka, kb = ((k,) if isinstance(k, str) else k for k in (keys[a], keys[b]))
                     if len(ka) != len(kb) and ka[: len(kb)] == kb[: len(ka)]:
                         raise ValueError(
-                            f"{a}={keys[a]!r} and {b}={keys[b]!r} clash: one is nested inside the other"
+                            f"the keys {a}={keys[a]!r} and {b}={keys[b]!r} clash: one is nested inside the other"
                         )
-        if keys["out_key"] == keys["log_weight_key"]:
-            raise ValueError("out_key and log_weight_key must differ")
-        self.target_log_prob_key = keys["target_log_prob_key"]
-        self.behaviour_log_prob_key = keys["behaviour_log_prob_key"]
-        self.reward_key = keys["reward_key"]
-        self.done_key = keys["done_key"]
-        self.mask_key = keys["mask_key"]
-        self.out_key = keys["out_key"]
-        self.log_weight_key = keys["log_weight_key"]
+        if keys["pdis_return"] == keys["log_weight"]:
+            raise ValueError("the keys pdis_return (out_key) and log_weight (log_weight_key) must differ")
         # the mask entry is optional, so it is not listed among the required in_keys
-        self.in_keys = [
-            self.target_log_prob_key,
-            self.behaviour_log_prob_key,
-            self.reward_key,
-            self.done_key,
-        ]
-        self.out_keys = [self.out_key, self.log_weight_key]
+        self.in_keys = [keys[name] for name in self._inputs_names[:-1]]
+        self.out_keys = [keys["pdis_return"], keys["log_weight"]]
+
+    @property
+    def target_log_prob_key(self) -> NestedKey:
+        """Full key of the target log-probability (``set_keys(target_log_prob=...)``)."""
+        return self.key("target_log_prob")
+
+    @property
+    def behaviour_log_prob_key(self) -> NestedKey:
+        """Full key of the behaviour log-probability (``set_keys(sample_log_prob=...)``)."""
+        return self.key("sample_log_prob")
+
+    @property
+    def reward_key(self) -> NestedKey:
+        """Full key of the reward, ``("next", tensor_keys.reward)``."""
+        return self.key("reward")
+
+    @property
+    def done_key(self) -> NestedKey:
+        """Full key of the done flags, ``("next", tensor_keys.done)``."""
+        return self.key("done")
+
+    @property
+    def mask_key(self) -> NestedKey:
+        """Full key of the optional validity mask."""
+        return self.key("mask")
+
+    @property
+    def out_key(self) -> NestedKey:
+        """Full key of the per-trajectory PDIS value written."""
+        return self.key("pdis_return")
+
+    @property
+    def log_weight_key(self) -> NestedKey:
+        """Full key of the log full-trajectory weight written."""
+        return self.key("log_weight")
 
     def _inputs(self, td: TensorDictBase):
         if not isinstance(td, TensorDictBase):

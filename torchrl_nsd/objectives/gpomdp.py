@@ -17,7 +17,7 @@ from tensordict.nn import (
     ProbabilisticTensorDictSequential,
     dispatch,
 )
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, unravel_key
 from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import _maybe_get_or_select, _sum_td_features
 
@@ -152,8 +152,11 @@ class GPOMDPLoss(LossModule):
     """G(PO)MDP loss: minimising it ascends the expected discounted return ``J``.
 
     The input is a batch of shape ``[N, T]`` whose row ``j`` is one trajectory started at
-    ``t = 0`` (see :mod:`torchrl_nsd._trajectories`: steps after the first ``done`` and
-    steps where ``("collector", "mask")`` is ``False`` are padding). With the discounted
+    ``t = 0`` (see :mod:`torchrl_nsd._trajectories`: steps after the first ``done`` are
+    padding, and so are the steps where a mask that TorchRL's
+    :attr:`~torchrl.objectives.LossModule.loss_mask_key` finds is ``False``: by default
+    (``"auto"``) ``("collector", "mask")`` and ``"shifted_valid"``; set ``loss.loss_mask_key``
+    to one key, or to ``None`` to use no mask). With the discounted
     rewards ``x_{j,t} = gamma^t r_{j,t}`` (exact ``gamma^t`` from the trajectory start) and
     the baseline ``b_t``, the G(PO)MDP estimate of the policy gradient (Eq. 2 of the
     paper, Baxter & Bartlett 2001) over the horizon ``T`` is::
@@ -236,27 +239,29 @@ class GPOMDPLoss(LossModule):
     class _AcceptedKeys:
         """Configurable tensordict keys, set with ``set_keys(name=key)``.
 
+        As in :class:`~torchrl.objectives.ReinforceLoss`, ``reward``, ``done`` and ``terminated``
+        are leaf names read under ``"next"``: after ``set_keys(reward="my_r")`` the loss reads
+        ``("next", "my_r")``. The padding mask is not one of these keys: it is TorchRL's
+        :attr:`~torchrl.objectives.LossModule.loss_mask_key` (see :class:`GPOMDPLoss`).
+
         Attributes:
             action (NestedKey): the stored action, scored under the current policy.
                 Defaults to ``"action"``.
-            reward (NestedKey): the reward of each step. Defaults to ``("next", "reward")``.
-            done (NestedKey): end of an episode; the first ``done`` of a row closes its
-                trajectory. Defaults to ``("next", "done")``.
+            reward (NestedKey): the reward of each step, read under ``"next"``. Defaults to ``"reward"``.
+            done (NestedKey): end of an episode, read under ``"next"``; the first ``done`` of a
+                row closes its trajectory. Defaults to ``"done"``.
             terminated (NestedKey): accepted for symmetry with TorchRL's losses but not
                 read: G(PO)MDP does not bootstrap, so termination and truncation both
-                end the Monte Carlo return. Defaults to ``("next", "terminated")``.
-            mask (NestedKey): optional validity mask (``False`` = padding).
-                Defaults to ``("collector", "mask")``.
+                end the Monte Carlo return. Defaults to ``"terminated"``.
             step_count (NestedKey): optional per-step counter (torchrl's ``StepCounter``);
                 when present, a row whose first step is not an episode start is refused.
                 Defaults to ``"step_count"``.
         """
 
         action: NestedKey = "action"
-        reward: NestedKey = ("next", "reward")
-        done: NestedKey = ("next", "done")
-        terminated: NestedKey = ("next", "terminated")
-        mask: NestedKey = ("collector", "mask")
+        reward: NestedKey = "reward"
+        done: NestedKey = "done"
+        terminated: NestedKey = "terminated"
         step_count: NestedKey = "step_count"
 
     tensor_keys: _AcceptedKeys
@@ -317,7 +322,7 @@ class GPOMDPLoss(LossModule):
     @property
     def in_keys(self) -> list[NestedKey]:
         if self._in_keys is None:
-            keys = [self.tensor_keys.action, self.tensor_keys.reward, self.tensor_keys.done]
+            keys = [self.tensor_keys.action, self._next_key("reward"), self._next_key("done")]
             keys += [key for key in self.actor_network.in_keys if key not in keys]
             self._in_keys = keys
         return self._in_keys
@@ -325,6 +330,21 @@ class GPOMDPLoss(LossModule):
     @in_keys.setter
     def in_keys(self, values) -> None:
         self._in_keys = values
+
+    def _next_key(self, name: str) -> NestedKey:
+        """``("next", leaf)`` for the leaf name ``tensor_keys.<name>`` (TorchRL's convention)."""
+        return unravel_key(("next", getattr(self.tensor_keys, name)))
+
+    def _valid_steps(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The ``[N, T]`` steps of each row's first episode, and-ed with every mask that
+        :attr:`loss_mask_key` finds (``"auto"``: TorchRL's ``("collector", "mask")`` and
+        ``"shifted_valid"``; ``None``: none)."""
+        mask = valid_step_mask(tensordict, self._next_key("done"), None)
+        for key in self._loss_mask_keys():
+            extra = tensordict.get(key, None)
+            if extra is not None:
+                mask = mask & _squeeze_trailing(extra, tensordict.batch_dims).to(torch.bool)
+        return mask
 
     def _log_prob(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """Log-prob of the stored actions and entropy under the current actor, ``[N, T]``."""
@@ -377,13 +397,13 @@ class GPOMDPLoss(LossModule):
                 f"but {int((first[:, 0] != 0).sum())} rows start mid-episode (step_count > 0): collect with "
                 "Collector(..., reset_at_each_iter=True, frames_per_batch=n_envs * horizon)"
             )
-        mask = valid_step_mask(tensordict, self.tensor_keys.done, self.tensor_keys.mask)
+        mask = self._valid_steps(tensordict)
         if mask.shape != tensordict.batch_size:
             raise ValueError(
                 f"valid_step_mask returned shape {list(mask.shape)} for a batch of shape "
                 f"{list(tensordict.batch_size)}"
             )
-        reward = _squeeze_trailing(tensordict.get(self.tensor_keys.reward), 2)
+        reward = _squeeze_trailing(tensordict.get(self._next_key("reward")), 2)
         reward = torch.where(mask, reward, torch.zeros_like(reward))
         x = _discount(reward, self.gamma)  # x_{j,t} = gamma^t r_{j,t} (diagnostics)
 
