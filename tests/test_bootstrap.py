@@ -1,6 +1,6 @@
 """Tests of the two-sample bootstrap test (Efron & Tibshirani, Algorithm 16.2; paper Eq. 10).
 
-Oracles: the mouse data of shared/notes/statistics.md (section 1), scipy's Welch
+Oracles: the mouse data of Efron & Tibshirani (Table 2.1), scipy's Welch
 statistic, an independent numpy implementation of Algorithm 16.2, and seeded Monte
 Carlo estimates of the size under H0 (judged by their binomial standard error).
 """

@@ -1,6 +1,6 @@
 """Tests of the windowed CUSUM and its run-length formulas (paper Eq. 25-27).
 
-Oracles: the ARL0 table and delays of shared/notes/statistics.md (section 2), the
+Oracles: a table of precomputed ARL0 values and delays (ARL0_TABLE), the
 paper's matrix formula of Eq. 27 solved with numpy, and seeded Monte Carlo.
 """
 from __future__ import annotations

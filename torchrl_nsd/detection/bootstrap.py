@@ -5,7 +5,7 @@ Algorithm 16.2 (p. 224), vectorised over the ``B`` bootstrap resamples and over
 any number of leading batch dimensions, so that thousands of independent tests
 (for instance, to estimate a type I error) run in a single call.
 
-Conventions (``shared/notes/statistics.md``, section 1):
+Conventions:
 
 * statistic: Welch ``t = (z̄ - ȳ) / sqrt(s_z²/n + s_y²/m)`` with unbiased
   (``ddof=1``) variances;

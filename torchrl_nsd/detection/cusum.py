@@ -15,8 +15,7 @@ reflected random walk on ``{0, ..., K}`` of Eq. 27:
 With ``a = alpha`` this is the in-control average run length :func:`arl0`; with
 ``a = power`` it is the detection delay :func:`expected_delay`. The paper's
 ``u (I - P_alpha)^{-1} 1`` (Eq. 27) also counts the visit to the absorbing alarm
-state, so it equals ``E[N_K] + 1`` (``count_alarm_step=True``); see
-``shared/notes/statistics.md``, section 2.
+state, so it equals ``E[N_K] + 1`` (``count_alarm_step=True``).
 """
 from __future__ import annotations
 
