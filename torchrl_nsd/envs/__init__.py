@@ -23,8 +23,6 @@ __all__ = [
     "DriftClockHook",
     "DriftTransform",
     "EnvParameterDrift",
-    "VectorMountainCarEnv",
-    "VectorPendulumEnv",
     "RandomWalk",
     "Schedule",
     "Sinusoid",
@@ -32,4 +30,6 @@ __all__ = [
     "SumSchedule",
     "TASKS",
     "Task",
+    "VectorMountainCarEnv",
+    "VectorPendulumEnv",
 ]
