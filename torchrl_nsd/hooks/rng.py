@@ -4,7 +4,8 @@ A TorchRL :class:`~torchrl.trainers.Trainer` checkpoint holds the policy, the op
 the collector's counters and every registered hook, but not the random number generators
 that drive the rest of a PG-NSD-RL run:
 
-* torch's global generator, from which the policy samples its actions;
+* torch's global generator, from which the policy samples its actions (with NumPy's and
+  Python's, through torchrl's :class:`~torchrl.checkpoint.GlobalRNGState`);
 * the :class:`torch.Generator` of each env (``VectorPendulumEnv.rng`` draws the initial states).
 
 (The detector's bootstrap generator is in its own ``state_dict`` and the drift clock is in
@@ -19,6 +20,7 @@ from collections.abc import Mapping
 from typing import Any
 
 import torch
+from torchrl.checkpoint import GlobalRNGState
 from torchrl.trainers import TrainerHookBase
 
 __all__ = ["RNGStateHook", "find_generators"]
@@ -73,8 +75,9 @@ class RNGStateHook(TrainerHookBase):
     Args:
         env: the collector's env; its generators are found by :func:`find_generators`.
         generators: further generators to checkpoint, by name.
-        global_rng: also checkpoint torch's global CPU generator (and the CUDA ones when
-            CUDA is initialised). Default: ``True``.
+        global_rng: also checkpoint the process-global generators with torchrl's
+            :class:`~torchrl.checkpoint.GlobalRNGState` (torch's CPU one, the accelerators'
+            when initialised, NumPy's and Python's). Default: ``True``.
 
     Examples:
         >>> import torch
@@ -121,10 +124,8 @@ class RNGStateHook(TrainerHookBase):
 
     def state_dict(self) -> dict[str, Any]:
         state: dict[str, Any] = {"generators": {k: g.get_state() for k, g in self.generators.items()}}
-        if self.global_rng:
-            state["torch"] = torch.get_rng_state()
-            if torch.cuda.is_available() and torch.cuda.is_initialized():
-                state["cuda"] = list(torch.cuda.get_rng_state_all())
+        if self.global_rng:  # torch (CPU and initialised accelerators), NumPy and Python
+            state["global"] = GlobalRNGState().state_dict()
         return state
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
@@ -137,10 +138,8 @@ class RNGStateHook(TrainerHookBase):
             )
         for name, gen in generators.items():
             gen.set_state(_byte_state(saved[name]))
-        if self.global_rng and "torch" in state_dict:
-            torch.set_rng_state(_byte_state(state_dict["torch"]))
-            if "cuda" in state_dict and torch.cuda.is_available():
-                torch.cuda.set_rng_state_all([_byte_state(s) for s in state_dict["cuda"]])
+        if self.global_rng and "global" in state_dict:
+            GlobalRNGState().load_state_dict(state_dict["global"])
 
     def register(self, trainer, name: str = "rng_state") -> None:
         """Register the hook's state under ``name`` (it runs at no training stage)."""
