@@ -21,13 +21,13 @@ def _one_thread():
 
 @pytest.fixture
 def make_policy_small():
-    """``make(seed=0)``: the Gaussian ``make_policy`` actor of a 2-env VectorPendulumEnv
+    """``make(seed=0)``: the Gaussian ``make_mlp_policy`` actor of a 2-env VectorPendulumEnv
     (32-32 tanh MLP, state-independent scale), built right after ``torch.manual_seed(seed)``."""
-    from torchrl_nsd import VectorPendulumEnv, make_policy
+    from torchrl_nsd import VectorPendulumEnv, make_mlp_policy
 
     def make(seed=0):
         torch.manual_seed(seed)
-        return make_policy(VectorPendulumEnv(num_envs=2))
+        return make_mlp_policy(VectorPendulumEnv(num_envs=2))
 
     return make
 

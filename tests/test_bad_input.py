@@ -35,7 +35,7 @@ from torchrl_nsd import (
     arl0,
     bootstrap_mean_test,
     expected_delay,
-    make_policy,
+    make_mlp_policy,
     make_nsd_trainer,
     threshold_for_arl0,
 )
@@ -109,7 +109,7 @@ def _run_config(cfg, make_batch):
 
 with torch.random.fork_rng():  # building it at import must not move the global RNG
     torch.manual_seed(0)  # make_policy_small() (a fixture cannot serve at import)
-    _LOSS_POLICY = make_policy(VectorPendulumEnv(num_envs=2))
+    _LOSS_POLICY = make_mlp_policy(VectorPendulumEnv(num_envs=2))
 CASES = {
     "ClampedRamp": (ClampedRamp, dict(onset=1, slope=0.5, duration=3), _run_schedule),
     "Step": (Step, dict(onset=1, magnitude=1.0), _run_schedule),

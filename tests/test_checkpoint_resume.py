@@ -21,7 +21,7 @@ RESUME = dict(iterations=12, num_envs=8, horizon=20, progress_bar=False, activat
 
 
 def _reward_drift_env(cfg):
-    """make_env with a reward drift: a change that a random policy's returns show at once."""
+    """make_task_env with a reward drift: a change that a random policy's returns show at once."""
     base = VectorPendulumEnv(num_envs=cfg.num_envs, max_steps=cfg.horizon, seed=cfg.seed)
     return TransformedEnv(base, DriftTransform(Step(onset=cfg.drift_onset, magnitude=-10.0), in_keys=[("next", "reward")]))
 
@@ -96,7 +96,7 @@ def _assert_same(a, b):
 class TestCheckpointResume:
     @pytest.fixture(autouse=True)
     def _reward_drift(self, monkeypatch):
-        monkeypatch.setattr(factory, "make_env", _reward_drift_env)
+        monkeypatch.setattr(factory, "make_task_env", _reward_drift_env)
 
     @pytest.mark.parametrize(
         "fast, stop_after",

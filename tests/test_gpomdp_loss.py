@@ -654,10 +654,10 @@ def test_rows_that_start_mid_episode_are_refused():
     from torchrl.collectors import Collector
     from torchrl.envs import StepCounter, TransformedEnv
 
-    from torchrl_nsd import VectorPendulumEnv, make_policy
+    from torchrl_nsd import VectorPendulumEnv, make_mlp_policy
 
     env = TransformedEnv(VectorPendulumEnv(num_envs=4, max_steps=20, seed=0), StepCounter())
-    policy = make_policy(env)
+    policy = make_mlp_policy(env)
     loss = GPOMDPLoss(policy)
     spanning = Collector(env, policy, frames_per_batch=4 * 8, total_frames=4 * 16, auto_register_policy_transforms=False)
     first, second = list(spanning)

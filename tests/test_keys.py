@@ -17,7 +17,7 @@ from torchrl.collectors import Collector
 from torchrl.envs import GymEnv, StepCounter, TransformedEnv
 
 from torchrl_nsd import GPOMDPLoss, IterationRecorder, PerDecisionISEstimator
-from torchrl_nsd.engines.trainer import make_policy
+from torchrl_nsd.engines.trainer import make_mlp_policy
 from torchrl_nsd.envs import VectorPendulumEnv
 from torchrl_nsd.estimators import EpisodeAssembler
 
@@ -61,11 +61,11 @@ def row_batches():
     padded ones with ``("collector", "mask")`` (``trajs_per_batch``)."""
     torch.manual_seed(0)
     env = VectorPendulumEnv(num_envs=6, max_steps=8, seed=0)
-    policy = make_policy(env)
+    policy = make_mlp_policy(env)
     rows = _collect(env, policy, frames_per_batch=48, total_frames=96, reset_at_each_iter=True)
     env = TransformedEnv(GymEnv("CartPole-v1"), StepCounter(max_steps=30))  # episodes of varied lengths
     env.set_seed(0)
-    padded_policy = make_policy(env)
+    padded_policy = make_mlp_policy(env)
     padded = _collect(env, padded_policy, frames_per_batch=60, trajs_per_batch=6, total_frames=120)
     for b in (*rows, *padded):  # a target log-prob for the estimator: π_b shifted per step
         b["target_log_prob"] = b["action_log_prob"] + 0.1 * torch.randn(b.batch_size)
@@ -103,7 +103,7 @@ def test_episode_assembler_and_recorder():
     torch.manual_seed(0)
     env = TransformedEnv(GymEnv("Pendulum-v1"), StepCounter(max_steps=9))
     env.set_seed(0)
-    batches = _collect(env, make_policy(env), frames_per_batch=12, total_frames=12 * 5)
+    batches = _collect(env, make_mlp_policy(env), frames_per_batch=12, total_frames=12 * 5)
     default, renamed = EpisodeAssembler(), EpisodeAssembler()
     renamed.set_keys(done=("ends", "d"), traj_ids=("my", "traj"), mask=("my", "mask"), step_count="t")
     emitted = 0

@@ -7,7 +7,7 @@ from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule
 from torch import nn
 from torchrl.modules import MLP, IndependentNormal, ProbabilisticActor
 
-from torchrl_nsd import make_policy
+from torchrl_nsd import make_mlp_policy
 from torchrl_nsd.collectors import TensorRolloutCollector
 from torchrl_nsd.collectors._policy import _kernel
 from torchrl_nsd.envs import DriftTransform, Step, VectorPendulumEnv
@@ -27,7 +27,7 @@ def _actor(net, env):
 
 
 NETS = {
-    "make_policy": lambda: make_policy(_env()).module[0].module,
+    "make_mlp_policy": lambda: make_mlp_policy(_env()).module[0].module,
     "relu_mlp": lambda: nn.Sequential(MLP(in_features=3, out_features=1, num_cells=[8, 8], activation_class=nn.ReLU),
                                       AddStateIndependentNormalScale(1, scale_mapping="softplus")),
     "fallback_layer": lambda: nn.Sequential(nn.Linear(3, 8), nn.LayerNorm(8), nn.Tanh(), nn.Linear(8, 1),
@@ -66,7 +66,7 @@ def _batches(policy_fn, kernels: bool, batches=3):
     return out
 
 
-@pytest.mark.parametrize("policy_fn", [make_policy, lambda env: _actor(NETS["relu_mlp"](), env)])
+@pytest.mark.parametrize("policy_fn", [make_mlp_policy, lambda env: _actor(NETS["relu_mlp"](), env)])
 def test_rollout_with_kernels_is_bitwise_the_rollout_with_modules(policy_fn):
     for a, b in zip(_batches(policy_fn, True), _batches(policy_fn, False), strict=True):
         assert (a == b).all()
@@ -75,7 +75,7 @@ def test_rollout_with_kernels_is_bitwise_the_rollout_with_modules(policy_fn):
 def test_hooks_and_global_hooks_are_honoured():
     env = _env()
     torch.manual_seed(0)
-    policy = make_policy(env)
+    policy = make_mlp_policy(env)
     collector = TensorRolloutCollector(env, policy, frames_per_batch=N * T, total_frames=-1)
     calls = []
     net = policy.module[0].module
@@ -97,7 +97,7 @@ def test_hooks_and_global_hooks_are_honoured():
 
 def test_patched_forward_is_called():
     torch.manual_seed(0)
-    net = NETS["make_policy"]()
+    net = NETS["make_mlp_policy"]()
     layer = net[0][0]
     layer.forward = lambda x: torch.zeros(x.shape[:-1] + (layer.out_features,))
     x = torch.randn(N, 3)

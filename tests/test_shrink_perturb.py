@@ -65,11 +65,11 @@ def test_params_from_bind_and_validation():
 
 
 def test_detector_hook_uses_it_on_an_alarm():
-    from torchrl_nsd import NonStationarityDetector, VectorPendulumEnv, make_policy
+    from torchrl_nsd import NonStationarityDetector, VectorPendulumEnv, make_mlp_policy
 
     torch.manual_seed(0)
     env = VectorPendulumEnv(num_envs=4, max_steps=5, seed=0)
-    policy = make_policy(env)
+    policy = make_mlp_policy(env)
     opt = torch.optim.Adam(policy.parameters(), lr=5e-3)
     adapt = ShrinkAndPerturb(shrink=0.5, noise=0.0)
     det = NonStationarityDetector(policy, window=2, activation=0, num_resamples=20, optimizer=opt, adaptation=adapt)

@@ -44,7 +44,16 @@ from .envs import (
 )
 from .estimators import PerDecisionISEstimator
 from .objectives import GPOMDPLoss
-from .engines import NSDConfig, SeedBatchedRunner, attach_nsd, make_env, make_nsd_trainer, make_policy
+from .engines import (
+    NSDConfig,
+    SeedBatchedRunner,
+    attach_nsd,
+    make_env,  # deprecated name of make_task_env
+    make_mlp_policy,
+    make_nsd_trainer,
+    make_policy,  # deprecated name of make_mlp_policy
+    make_task_env,
+)
 from .hooks import IterationRecorder, NonStationarityDetector, RNGStateHook, StreamingChangeDetector
 
 __version__ = "0.1.0"
@@ -86,9 +95,9 @@ __all__ = [
     "expected_delay",
     "log_d2_categorical",
     "log_d2_gaussian",
-    "make_env",
+    "make_mlp_policy",
     "make_nsd_trainer",
-    "make_policy",
+    "make_task_env",
     "optimal_target_categorical",
     "optimal_target_gaussian",
     "reset_optimizer",

@@ -73,9 +73,9 @@ class TensorRolloutCollector(BaseCollector):
     Examples:
         >>> from torchrl.envs import TransformedEnv
         >>> from torchrl_nsd.envs import DriftTransform, VectorPendulumEnv, Step
-        >>> from torchrl_nsd import make_policy
+        >>> from torchrl_nsd import make_mlp_policy
         >>> env = TransformedEnv(VectorPendulumEnv(4, max_steps=10, seed=0), DriftTransform(Step(0, 1.0), index=2))
-        >>> collector = TensorRolloutCollector(env, make_policy(env), frames_per_batch=40, total_frames=80)
+        >>> collector = TensorRolloutCollector(env, make_mlp_policy(env), frames_per_batch=40, total_frames=80)
         >>> batches = list(collector)
         >>> len(batches), batches[0].batch_size, float(batches[0]["next", "drift"][0, 0])
         (2, torch.Size([4, 10]), 1.0)

@@ -3,9 +3,9 @@ from __future__ import annotations
 
 from .branching import branch_point, run_branched
 from .seed_batched import SeedBatchedRunner
-from .trainer import NSDConfig, attach_nsd, make_env, make_nsd_trainer, make_policy
+from .trainer import NSDConfig, attach_nsd, make_env, make_mlp_policy, make_nsd_trainer, make_policy, make_task_env
 
 __all__ = [
-    "NSDConfig", "SeedBatchedRunner", "attach_nsd", "branch_point", "make_env", "make_nsd_trainer", "make_policy",
-    "run_branched",
+    "NSDConfig", "SeedBatchedRunner", "attach_nsd", "branch_point", "make_mlp_policy", "make_nsd_trainer",
+    "make_task_env", "run_branched",
 ]

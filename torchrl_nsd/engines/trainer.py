@@ -175,8 +175,9 @@ def _check_config_fields(cfg: NSDConfig) -> None:
         raise ValueError(f"checkpoint_path must be a path or None, got {cfg.checkpoint_path!r}")
 
 
-def make_env(cfg: NSDConfig) -> EnvBase:
-    """The batched task of ``cfg`` with the drift transform (Eq. 28–29) when enabled."""
+def make_task_env(cfg: NSDConfig) -> EnvBase:
+    """The batched task ``cfg.env`` (one of the paper's, :data:`~torchrl_nsd.envs.TASKS`) with the
+    drift transform (Eq. 28–29) when enabled."""
     task = TASKS[cfg.env]
     base = task.env_class(num_envs=cfg.num_envs, max_steps=cfg.horizon, seed=cfg.seed)
     return TransformedEnv(base, DriftTransform(drift_schedule(cfg), in_keys=["observation"], index=task.drift_index))
@@ -191,12 +192,13 @@ def drift_schedule(cfg: NSDConfig) -> ClampedRamp:
     return ClampedRamp(onset=cfg.drift_onset, slope=slope, duration=cfg.drift_duration)
 
 
-def make_policy(env: EnvBase, hidden=(32, 32), init_scale: float = 1.0) -> ProbabilisticActor:
-    """A 32-32 tanh network: Gaussian (state-independent scale) or categorical policy.
+def make_mlp_policy(env: EnvBase, hidden=(32, 32), init_scale: float = 1.0) -> ProbabilisticActor:
+    """The paper's 32-32 tanh MLP policy for any env with an ``"observation"`` entry: Gaussian
+    (state-independent scale) for a continuous action, categorical (one-hot) for a discrete one.
 
     Examples:
         >>> from torchrl_nsd.envs import VectorPendulumEnv
-        >>> actor = make_policy(VectorPendulumEnv(num_envs=4))
+        >>> actor = make_mlp_policy(VectorPendulumEnv(num_envs=4))
         >>> actor(VectorPendulumEnv(num_envs=4).reset())["action"].shape
         torch.Size([4, 1])
     """
@@ -217,6 +219,11 @@ def make_policy(env: EnvBase, hidden=(32, 32), init_scale: float = 1.0) -> Proba
         module, in_keys=["loc", "scale"], distribution_class=IndependentNormal,
         return_log_prob=True, spec=action_spec,
     )
+
+
+# the former names, deprecated (they read as generic factories): kept so existing code runs
+make_env = make_task_env
+make_policy = make_mlp_policy
 
 
 def schedule_kwargs(cfg: NSDConfig) -> dict:
@@ -349,8 +356,8 @@ def make_nsd_trainer(
     if cfg.num_threads is not None:
         torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)
-    env = make_env(cfg)
-    policy = make_policy(env, cfg.hidden, cfg.init_scale)
+    env = make_task_env(cfg)
+    policy = make_mlp_policy(env, cfg.hidden, cfg.init_scale)
     collector_kwargs = dict(
         frames_per_batch=cfg.frames_per_batch,
         total_frames=cfg.frames_per_batch * cfg.iterations,
