@@ -9,6 +9,8 @@ domain of Eq. 15 with a damped Newton method, vectorised over all states.
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 
 from torchrl_nsd._validation import (
@@ -86,14 +88,51 @@ class _Problem:
         return x if self.flat else x.unsqueeze(-1)
 
 
-def _log_d2_parts(mu, v, pb):
-    """The per-dimension pieces of ``L_i = log d2(π‖π_i)`` shared by F and its derivatives.
+class _LogD2Parts(NamedTuple):
+    """The pieces of ``L_i = log d2(π‖π_i)`` at (μ, v) shared by F and its derivatives (Sec. 4.1).
 
     Per dimension ``ℓ_i = log q_i - ½ log(v c_i) + δ_i²/c_i`` with ``c_i = 2q_i - v`` and
-    ``δ_i = μ - m_i`` (Sec. 4.1). Returns ``r = L1 - L2`` per state (which sets the
-    softmax weights, and is computed without the ``log v`` terms that cancel), the
-    per-dimension ``c_i``, ``1/c_i``, ``δ_i/c_i`` and ``δ_i²/c_i``.
+    ``δ_i = μ - m_i``.
     """
+
+    r: torch.Tensor  # L1 - L2 per state (sets the softmax weights; the log v terms cancel)
+    c1: torch.Tensor  # c_i = 2 q_i - v, per dimension
+    c2: torch.Tensor
+    ic1: torch.Tensor  # 1 / c_i
+    ic2: torch.Tensor
+    dc1: torch.Tensor  # δ_i / c_i
+    dc2: torch.Tensor
+    e2: torch.Tensor  # δ_2² / c_2
+
+
+class _Direction(NamedTuple):
+    """The Newton direction of F at a point, for every state."""
+
+    f: torch.Tensor | None  # F at the point (None: not computed)
+    p_mu: torch.Tensor  # the direction p = -(∇²F)⁻¹ ∇F, μ and v parts
+    p_v: torch.Tensor
+    slope: torch.Tensor  # ∇Fᵀp = -λ², λ the Newton decrement
+    room: torch.Tensor  # v_max - v: what is left below the bound of Eq. 15
+
+
+class _NewtonSystem(NamedTuple):
+    """``(A + ww u uᵀ) p = -g`` for every state: the Newton system of F (see :func:`_newton_step`).
+
+    ``A`` is block-diagonal with one 2x2 block ``[[a, b], [b, e]]`` per action dimension.
+    """
+
+    ww: torch.Tensor  # w1 w2, per state
+    g_mu: torch.Tensor  # ∇F, μ and v parts
+    g_v: torch.Tensor
+    a: torch.Tensor  # the 2x2 blocks of A
+    b: torch.Tensor
+    e: torch.Tensor
+    u_mu: torch.Tensor  # u = g1 - g2 (the gradients of L1 and L2), μ and v parts
+    u_v: torch.Tensor
+
+
+def _log_d2_parts(mu, v, pb) -> _LogD2Parts:
+    """The pieces of ``L_i`` at (μ, v) shared by F and its derivatives (:class:`_LogD2Parts`)."""
     c1 = pb.two_q1 - v
     c2 = pb.two_q2 - v
     ic1, ic2 = c1.reciprocal(), c2.reciprocal()
@@ -103,7 +142,7 @@ def _log_d2_parts(mu, v, pb):
     e1, e2 = d1.mul_(dc1), d2.mul_(dc2)  # δ_i²/c_i (overwrites δ_i)
     # ℓ1 - ℓ2 = log(q1/q2) + δ1²/c1 - δ2²/c2 - ½ log(c1/c2)
     r = pb.rowsum(torch.add(pb.log_q12, e1).sub_(e2).sub_((c1 * ic2).log_(), alpha=0.5))
-    return r, c1, c2, ic1, ic2, dc1, dc2, e2
+    return _LogD2Parts(r, c1, c2, ic1, ic2, dc1, dc2, e2)
 
 
 def _weights(r):
@@ -120,18 +159,17 @@ def _log_sum(r, w1, w2, v, c2, e2, pb):
 
 def _objective(mu, v, pb):
     """F = log(d2(π‖π1) + d2(π‖π2)) per state; d2 of a diagonal Gaussian is Π_j d2_j."""
-    r, _, c2, _, _, _, _, e2 = _log_d2_parts(mu, v, pb)
-    return _log_sum(r, *_weights(r), v, c2, e2, pb)
+    parts = _log_d2_parts(mu, v, pb)
+    return _log_sum(parts.r, *_weights(parts.r), v, parts.c2, parts.e2, pb)
 
 
-def _newton_direction(mu, v, pb, *, with_f=True):
+def _newton_direction(mu, v, pb, *, with_f=True) -> _Direction:
     """Objective, Newton direction and slope of F at (μ, v), all states at once.
 
     ∇F = Σ_i w_i ∇L_i and ∇²F = Σ_i w_i H_i + w1 w2 (g1 - g2)(g1 - g2)ᵀ with softmax
     weights w of (L1, L2); the first term is block-diagonal (one 2x2 block per action
-    dimension), the second has rank one (see :func:`_newton_step_of`). Returns
-    ``(F, p_μ, p_v, gᵀp, v_max - v)`` (the room left below the bound of Eq. 15, for the
-    fraction-to-boundary rule); ``F`` is None unless ``with_f``.
+    dimension), the second has rank one (see :func:`_newton_step`). The room left below the
+    bound of Eq. 15 is for the fraction-to-boundary rule; ``F`` is None unless ``with_f``.
     """
     r, c1, c2, ic1, ic2, dc1, dc2, e2 = _log_d2_parts(mu, v, pb)
     w1, w2 = _weights(r)
@@ -151,32 +189,34 @@ def _newton_direction(mu, v, pb, *, with_f=True):
     # rank-one term: u = g1 - g2 per dimension
     u_mu = (dc1 - dc2).mul_(2.0)
     u_v = torch.addcmul(torch.addcmul((ic1 - ic2).mul_(0.5), dc1, dc1), dc2, dc2, value=-1.0)
-    p_mu, p_v, slope = _newton_step_of(w1.mul_(w2), g_mu, g_v, a, b, e, u_mu, u_v, pb)
-    return f, p_mu, p_v, slope, pb.v_max - v
+    p_mu, p_v, slope = _newton_step(_NewtonSystem(w1.mul_(w2), g_mu, g_v, a, b, e, u_mu, u_v), pb)
+    return _Direction(f, p_mu, p_v, slope, pb.v_max - v)
 
 
-def _newton_step_of(ww, g_mu, g_v, a, b, e, u_mu, u_v, pb):
-    """``p = -(A + ww u uᵀ)⁻¹ g`` and the slope ``gᵀp = -λ²`` (overwrites its inputs).
+def _newton_step(system: _NewtonSystem, pb) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``p = -(A + ww u uᵀ)⁻¹ g`` and the slope ``gᵀp = -λ²`` of the Newton system (its tensors
+    are left as they are).
 
-    ``A`` is block-diagonal with one 2x2 block ``[[a, b], [b, e]]`` per action dimension,
-    ``u = (u_μ, u_v)`` and ``ww = w1 w2`` per state. One action dimension: one 2x2 system
-    per state, solved exactly; otherwise Sherman-Morrison, O(d).
+    One action dimension: one 2x2 system per state, solved exactly; otherwise
+    Sherman-Morrison over the block-diagonal ``A``, O(d).
     """
+    ww, g_mu, g_v, a, b, e, u_mu, u_v = system
     if pb.flat:
-        wu_mu, wu_v = ww * u_mu, ww.mul_(u_v)
-        a.addcmul_(wu_mu, u_mu)
-        b.addcmul_(wu_mu, u_v)
-        e.addcmul_(wu_v, u_v)
-        # results go into buffers whose values are not needed any more: a new buffer of a
-        # large batch can cost more (page faults) than the arithmetic
-        inv_det = torch.mul(a, e, out=u_mu).addcmul_(b, b, value=-1.0).reciprocal_()
+        # A + ww u uᵀ is one 2x2 matrix per state: Cramer's rule
+        wu_mu, wu_v = ww * u_mu, ww * u_v
+        a = torch.addcmul(a, wu_mu, u_mu)
+        b = torch.addcmul(b, wu_mu, u_v)
+        e = torch.addcmul(e, wu_v, u_v)
+        # the results go into this function's buffers whose values are not needed any more:
+        # a new buffer of a large batch can cost more (page faults) than the arithmetic
+        inv_det = torch.mul(a, e, out=wu_v).addcmul_(b, b, value=-1.0).reciprocal_()
         p_mu = torch.mul(b, g_v, out=wu_mu).addcmul_(e, g_mu, value=-1.0).mul_(inv_det)
         p_v = b.mul_(g_mu).addcmul_(a, g_v, value=-1.0).mul_(inv_det)
-        slope = g_mu.mul_(p_mu).addcmul_(g_v, p_v)
+        slope = torch.mul(g_mu, p_mu, out=a).addcmul_(g_v, p_v)
         return p_mu, p_v, slope
-    s = pb.col(ww.sqrt_())
-    u_mu.mul_(s)
-    u_v.mul_(s)
+    s = pb.col(ww.sqrt())
+    u_mu = u_mu * s
+    u_v = u_v * s
     inv_det = torch.addcmul(a * e, b, b, value=-1.0).reciprocal_()
     # A⁻¹(-g) and A⁻¹u block by block
     x_mu = torch.addcmul(b * g_v, e, g_mu, value=-1.0).mul_(inv_det)
@@ -189,7 +229,7 @@ def _newton_step_of(ww, g_mu, g_v, a, b, e, u_mu, u_v, pb):
     coef = u_x.div_(u_y)
     p_mu = x_mu.sub_(coef * y_mu)
     p_v = x_v.sub_(coef * y_v)
-    slope = g_mu.mul_(p_mu).addcmul_(g_v, p_v).sum(-1)
+    slope = torch.mul(g_mu, p_mu, out=y_mu).addcmul_(g_v, p_v).sum(-1)
     return p_mu, p_v, slope
 
 
@@ -198,10 +238,10 @@ def _max_step(v, p_v, room, pb):
 
     ``room = v_max - v``. The largest feasible α is ``1 / max_j rate_j`` with
     ``rate = max(-p_v / v, p_v / room)`` (one of the two is >= 0); returns
-    ``min(1, 0.99 / rate)`` per state. Overwrites ``room``.
+    ``min(1, 0.99 / rate)`` per state.
     """
-    rate = v.neg()
-    rate = torch.maximum(torch.div(p_v, rate, out=rate), torch.div(p_v, room, out=room), out=rate)
+    rate = torch.div(p_v, v.neg())
+    rate = torch.maximum(rate, torch.div(p_v, room), out=rate)
     if not pb.flat:
         rate = rate.amax(-1)
     return rate.clamp_(min=_FRACTION_TO_BOUNDARY).reciprocal_().mul_(_FRACTION_TO_BOUNDARY)
@@ -226,7 +266,7 @@ def _start_and_direction(m1, q1, m2, q2, pb):
     At this point ``δ_i / c_i = ∓Δ / (c1 + c2) = ∓k`` exactly, which simplifies the
     derivatives of :func:`_newton_direction` (same formulas with ``δ1/c1 = -k``,
     ``δ2/c2 = k`` and ``w1 + w2 = 1``) and spares the cancellation in ``μ0 - m_i``.
-    Returns ``(μ0, v0, p_μ, p_v, gᵀp, v_max - v0)``.
+    Returns ``(μ0, v0, direction)`` (F not computed).
 
     Temporaries are updated in place where the value they hold is not needed any more (the
     same operations: a new buffer of a large batch costs page faults).
@@ -260,8 +300,8 @@ def _start_and_direction(m1, q1, m2, q2, pb):
     e.addcmul_(k2, a)  # + 2k² (w1/c1 + w2/c2)
     u_mu = k.mul_(-4.0)
     u_v = ic1.sub_(ic2).mul_(0.5)
-    p_mu, p_v, slope = _newton_step_of(w1.mul_(w2), g_mu, g_v, a, b, e, u_mu, u_v, pb)
-    return mu, v, p_mu, p_v, slope, pb.v_max - v
+    p_mu, p_v, slope = _newton_step(_NewtonSystem(w1.mul_(w2), g_mu, g_v, a, b, e, u_mu, u_v), pb)
+    return mu, v, _Direction(None, p_mu, p_v, slope, pb.v_max - v)
 
 
 def _backtrack(mu0, v0, p_mu, p_v, f0, slope, alpha, pb):
@@ -455,6 +495,61 @@ def _squared_float64(x, d):
     return y.square_() if x.dtype != torch.float64 else y.square()
 
 
+class _TentativeStep(NamedTuple):
+    """A Newton step taken without its Armijo test, which the next iteration checks."""
+
+    mu: torch.Tensor  # the point it was taken from
+    v: torch.Tensor
+    p_mu: torch.Tensor  # its direction
+    p_v: torch.Tensor
+    f: torch.Tensor | None  # F at the point (None: not computed yet)
+    slope: torch.Tensor  # ∇Fᵀp = -λ² at the point
+    alpha: torch.Tensor  # the step length taken
+    lam2: torch.Tensor  # λ² at the point
+
+    def select(self, idx) -> _TentativeStep:
+        return _TentativeStep(*(None if x is None else x.index_select(0, idx) for x in self))
+
+
+def _armijo_repair(step: _TentativeStep, mu, v, direction: _Direction, pb):
+    """Check the Armijo condition of the tentative ``step`` that led to (μ, v); backtrack the failures.
+
+    ``direction`` (computed at (μ, v), with F) gives F there. The rare states whose step fails
+    the test are moved back and backtracked (:func:`_backtrack`), and ``mu``, ``v`` and
+    ``direction`` are updated in place for them. Steps from points with ``λ² <= _ARMIJO_SKIP``
+    are not checked. Returns None when every step passes, else the indices of the states whose
+    line search stalled (no decrease although λ² > tol; their slope is set to 0 so that they
+    stop here, for the dual fallback).
+    """
+    f0 = _objective(step.mu, step.v, pb) if step.f is None else step.f
+    bound = torch.addcmul(f0, step.alpha, step.slope, value=_ARMIJO_C1)
+    bound.masked_fill_(step.lam2 <= _ARMIJO_SKIP, float("inf"))  # unchecked steps
+    excess = direction.f - bound
+    if float(excess.amax()) <= 0.0:  # (False with a NaN: then look at every state)
+        return None
+    bad = (~(excess <= 0.0)).nonzero().squeeze(-1)
+    sub = pb.select(bad)
+    mu_b, v_b, ok = _backtrack(
+        *(x.index_select(0, bad) for x in (step.mu, step.v, step.p_mu, step.p_v, f0, step.slope, step.alpha)), sub
+    )
+    mu.index_copy_(0, bad, mu_b)
+    v.index_copy_(0, bad, v_b)
+    for full, part in zip(direction, _newton_direction(mu_b, v_b, sub)):
+        full.index_copy_(0, bad, part)
+    stalled = bad[~ok]
+    direction.slope.index_fill_(0, stalled, 0.0)
+    return stalled
+
+
+def _store(mu, v, idx, mu_a, v_a):
+    """The results ``(mu, v)`` with the active states' ``(mu_a, v_a)`` written at ``idx`` (None: all)."""
+    if idx is None:
+        return mu_a, v_a
+    mu.index_copy_(0, idx, mu_a)
+    v.index_copy_(0, idx, v_a)
+    return mu, v
+
+
 def _newton_solve(m1, q1, m2, q2, flat, *, max_iter, tol):
     """Damped Newton on F for all states, then the dual fallback where it fails.
 
@@ -463,57 +558,38 @@ def _newton_solve(m1, q1, m2, q2, flat, *, max_iter, tol):
     :func:`_start_and_direction`), and takes the fraction-to-boundary step.
     States with ``λ² <= tol`` stop after that step. For the others the step is
     tentative: its Armijo condition is checked at the next iteration, whose F at the
-    new point comes with the direction, and the rare states that fail it are moved back
-    and backtracked (:func:`_backtrack`): the accepted iterates are those of a classical
-    Armijo line search that tries the full step first, at one evaluation per iteration
-    instead of two in the common case. Steps from points with ``λ² <= _ARMIJO_SKIP`` are
-    not checked at all (deep in the region of quadratic convergence, where the full step
-    decreases F by about λ²/2): then F itself is never computed. Convergence is still
-    decided by the decrement at the final point only. While every state is active no
-    indexing is done at all; once some have converged, the others are compacted.
+    new point comes with the direction (:func:`_armijo_repair`): the accepted iterates are
+    those of a classical Armijo line search that tries the full step first, at one
+    evaluation per iteration instead of two in the common case. Steps from points with
+    ``λ² <= _ARMIJO_SKIP`` are not checked at all (deep in the region of quadratic
+    convergence, where the full step decreases F by about λ²/2): then F itself is never
+    computed. Convergence is still decided by the decrement at the final point only. While
+    every state is active no indexing is done at all; once some have converged, the others
+    are compacted.
     """
     pb = _Problem.build(m1, q1, m2, q2, flat)
-    mu_a, v_a, p_mu, p_v, slope, room = _start_and_direction(m1, q1, m2, q2, pb)
+    mu_a, v_a, direction = _start_and_direction(m1, q1, m2, q2, pb)
     n = mu_a.shape[0]
     device = mu_a.device
     failed = None  # states handed to the dual fallback (bool mask once there are some)
     mu = v = None  # results, allocated when the first states stop
     idx = None  # global indices of the active states; None: all of them
-    # point, direction, F (None: not computed), slope, α and λ² of the last step, while
-    # the next iteration has to check its Armijo condition for some states
-    pending = None
-    f = None
+    pending = None  # the tentative step of the last iteration, while some are to be checked
     for it in range(max_iter):
         if it:  # the direction at the starting point comes with it
-            f, p_mu, p_v, slope, room = _newton_direction(mu_a, v_a, pb, with_f=pending is not None)
+            direction = _newton_direction(mu_a, v_a, pb, with_f=pending is not None)
         if pending is not None:
-            mu0, v0, pm0, pv0, f0, slope0, alpha0, lam0 = pending
-            if f0 is None:
-                f0 = _objective(mu0, v0, pb)
-            bound = torch.addcmul(f0, alpha0, slope0, value=_ARMIJO_C1)
-            bound.masked_fill_(lam0 <= _ARMIJO_SKIP, float("inf"))  # unchecked steps
-            excess = f - bound
-            if not float(excess.amax()) <= 0.0:  # some tentative steps fail (or NaN)
-                bad = (~(excess <= 0.0)).nonzero().squeeze(-1)
-                sub = pb.select(bad)
-                mu_b, v_b, ok = _backtrack(
-                    *(x.index_select(0, bad) for x in (mu0, v0, pm0, pv0, f0, slope0, alpha0)), sub
-                )
-                mu_a.index_copy_(0, bad, mu_b)
-                v_a.index_copy_(0, bad, v_b)
-                for full, part in zip((f, p_mu, p_v, slope, room), _newton_direction(mu_b, v_b, sub)):
-                    full.index_copy_(0, bad, part)
-                # stalled line search (no decrease although λ² > tol): stop these states
-                # here and hand them to the dual fallback
-                stalled = bad[~ok]
-                slope.index_fill_(0, stalled, 0.0)
+            stalled = _armijo_repair(pending, mu_a, v_a, direction, pb)
+            if stalled is not None:
                 if failed is None:
                     failed = torch.zeros(n, dtype=torch.bool, device=device)
                 failed.index_fill_(0, stalled if idx is None else idx.index_select(0, stalled), True)
+        _, p_mu, p_v, slope, room = direction
         alpha = _max_step(v_a, p_v, room, pb)
         lam2_max = -float(slope.amin())  # max λ²; NaN if any λ² is NaN
         lam2 = None if lam2_max <= min(tol, _ARMIJO_SKIP) else slope.neg()
-        pending = None if lam2_max <= _ARMIJO_SKIP else (mu_a, v_a, p_mu, p_v, f, slope, alpha, lam2)
+        pending = None if lam2_max <= _ARMIJO_SKIP else _TentativeStep(
+            mu_a, v_a, p_mu, p_v, direction.f, slope, alpha, lam2)
         a = pb.col(alpha)
         if pending is None:  # nothing refers to the current point: step in place
             mu_a.addcmul_(a, p_mu)
@@ -526,11 +602,7 @@ def _newton_solve(m1, q1, m2, q2, flat, *, max_iter, tol):
         if keep is not None and keep.numel() == mu_a.shape[0]:
             continue  # every state goes on: no indexing at all
         # some (or all) states stop: store the active states, keep those going on
-        if idx is None:
-            mu, v = mu_a, v_a
-        else:
-            mu.index_copy_(0, idx, mu_a)
-            v.index_copy_(0, idx, v_a)
+        mu, v = _store(mu, v, idx, mu_a, v_a)
         if keep is None:
             idx = None
             break
@@ -538,30 +610,34 @@ def _newton_solve(m1, q1, m2, q2, flat, *, max_iter, tol):
         pb = pb.select(keep)
         mu_a, v_a = mu_a.index_select(0, keep), v_a.index_select(0, keep)
         if pending is not None:
-            pending = tuple(None if x is None else x.index_select(0, keep) for x in pending)
+            pending = pending.select(keep)
     else:  # max_iter reached: the states still active go to the dual fallback
+        mu, v = _store(mu, v, idx, mu_a, v_a)
         if idx is None:
-            mu, v = mu_a, v_a
             idx = torch.arange(n, device=device)
-        else:
-            mu.index_copy_(0, idx, mu_a)
-            v.index_copy_(0, idx, v_a)
         if failed is None:
             failed = torch.zeros(n, dtype=torch.bool, device=device)
         failed.index_fill_(0, idx, True)
-    # states where Newton on F did not converge (distant policies: F is then nearly
-    # max(L1, L2) with a sharp curved valley) are solved through the dual problem
     if failed is not None:
-        idx = failed.nonzero().squeeze(-1)
-        sel = [x.index_select(0, idx) for x in (m1, q1, m2, q2)]
-        if flat:
-            sel = [x.unsqueeze(-1) for x in sel]
-        mu_d, v_d = _dual_solve(*sel, max_iter=max(max_iter, 100))
-        if flat:
-            mu_d, v_d = mu_d.squeeze(-1), v_d.squeeze(-1)
-        mu.index_copy_(0, idx, mu_d)
-        v.index_copy_(0, idx, v_d)
+        _dual_fallback(failed, m1, q1, m2, q2, flat, mu, v, max_iter=max_iter)
     return mu, v
+
+
+def _dual_fallback(failed, m1, q1, m2, q2, flat, mu, v, *, max_iter) -> None:
+    """Solve the ``failed`` states through the dual problem (:func:`_dual_solve`), into ``mu``, ``v``.
+
+    Newton on F does not converge for distant policies: F is then nearly max(L1, L2), with a
+    sharp curved valley.
+    """
+    idx = failed.nonzero().squeeze(-1)
+    sel = [x.index_select(0, idx) for x in (m1, q1, m2, q2)]
+    if flat:
+        sel = [x.unsqueeze(-1) for x in sel]
+    mu_d, v_d = _dual_solve(*sel, max_iter=max(max_iter, 100))
+    if flat:
+        mu_d, v_d = mu_d.squeeze(-1), v_d.squeeze(-1)
+    mu.index_copy_(0, idx, mu_d)
+    v.index_copy_(0, idx, v_d)
 
 
 def optimal_target_categorical(probs1, probs2) -> torch.Tensor:
