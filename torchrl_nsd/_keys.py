@@ -33,7 +33,12 @@ from tensordict.utils import NestedKey, unravel_key
 
 from ._validation import check_key
 
-__all__ = ["KeyedMixin"]
+__all__ = ["KeyedMixin", "key_property"]
+
+
+def key_property(name: str, doc: str) -> property:
+    """A read-only property holding the full nested key of the entry ``name`` (:meth:`KeyedMixin.key`)."""
+    return property(lambda self: self.key(name), doc=doc)
 
 
 class KeyedMixin:

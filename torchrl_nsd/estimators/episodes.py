@@ -69,7 +69,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
-from .._keys import KeyedMixin
+from .._keys import KeyedMixin, key_property
 from .._validation import check_bool, check_key
 
 __all__ = ["EpisodeAssembler"]
@@ -171,25 +171,10 @@ class EpisodeAssembler(KeyedMixin):
         self._pending: dict = {}
         self._orphans: set = set()
 
-    @property
-    def done_key(self) -> NestedKey:
-        """Full key of the end-of-episode flag, ``("next", tensor_keys.done)``."""
-        return self.key("done")
-
-    @property
-    def traj_key(self) -> NestedKey:
-        """Full key of the trajectory ids."""
-        return self.key("traj_ids")
-
-    @property
-    def mask_key(self) -> NestedKey:
-        """Full key of the validity mask read, and written into the emitted batch."""
-        return self.key("mask")
-
-    @property
-    def step_count_key(self) -> NestedKey:
-        """Full key of the per-step counter."""
-        return self.key("step_count")
+    done_key = key_property("done", 'Full key of the end-of-episode flag, ``("next", tensor_keys.done)``.')
+    traj_key = key_property("traj_ids", "Full key of the trajectory ids.")
+    mask_key = key_property("mask", "Full key of the validity mask read, and written into the emitted batch.")
+    step_count_key = key_property("step_count", "Full key of the per-step counter.")
 
     @property
     def num_pending(self) -> int:

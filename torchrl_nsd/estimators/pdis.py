@@ -18,7 +18,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from torchrl_nsd._keys import KeyedMixin
+from torchrl_nsd._keys import KeyedMixin, key_property
 from torchrl_nsd._trajectories import valid_step_mask
 
 __all__ = ["PerDecisionISEstimator"]
@@ -167,40 +167,13 @@ class PerDecisionISEstimator(KeyedMixin, TensorDictModuleBase):
         self.in_keys = [keys[name] for name in self._inputs_names[:-1]]
         self.out_keys = [keys["pdis_return"], keys["log_weight"]]
 
-    @property
-    def target_log_prob_key(self) -> NestedKey:
-        """Full key of the target log-probability (``set_keys(target_log_prob=...)``)."""
-        return self.key("target_log_prob")
-
-    @property
-    def behaviour_log_prob_key(self) -> NestedKey:
-        """Full key of the behaviour log-probability (``set_keys(sample_log_prob=...)``)."""
-        return self.key("sample_log_prob")
-
-    @property
-    def reward_key(self) -> NestedKey:
-        """Full key of the reward, ``("next", tensor_keys.reward)``."""
-        return self.key("reward")
-
-    @property
-    def done_key(self) -> NestedKey:
-        """Full key of the done flags, ``("next", tensor_keys.done)``."""
-        return self.key("done")
-
-    @property
-    def mask_key(self) -> NestedKey:
-        """Full key of the optional validity mask."""
-        return self.key("mask")
-
-    @property
-    def out_key(self) -> NestedKey:
-        """Full key of the per-trajectory PDIS value written."""
-        return self.key("pdis_return")
-
-    @property
-    def log_weight_key(self) -> NestedKey:
-        """Full key of the log full-trajectory weight written."""
-        return self.key("log_weight")
+    target_log_prob_key = key_property("target_log_prob", "Full key of the target log-probability.")
+    behaviour_log_prob_key = key_property("sample_log_prob", "Full key of the behaviour log-probability.")
+    reward_key = key_property("reward", 'Full key of the reward, ``("next", tensor_keys.reward)``.')
+    done_key = key_property("done", 'Full key of the done flags, ``("next", tensor_keys.done)``.')
+    mask_key = key_property("mask", "Full key of the optional validity mask.")
+    out_key = key_property("pdis_return", "Full key of the per-trajectory PDIS value written.")
+    log_weight_key = key_property("log_weight", "Full key of the log full-trajectory weight written.")
 
     def _inputs(self, td: TensorDictBase):
         if not isinstance(td, TensorDictBase):
