@@ -41,7 +41,7 @@ def iterations(device: torch.device, size: int, window: int) -> tuple[dict[str, 
         start = time.perf_counter()
         runner.step()
         _sync(device)
-        out.setdefault(runner.schedules[0].history[-1]["role"], []).append(time.perf_counter() - start)
+        out.setdefault(runner.schedules[0].history[-1].role, []).append(time.perf_counter() - start)
     return out, runner.returns[0]
 
 

@@ -33,7 +33,7 @@ def batched_iterations(size: int, window: int) -> dict[str, list[float]]:
     for _ in range(2 * window):
         start = time.perf_counter()
         runner.step()
-        role = runner.schedules[0].history[-1]["role"]
+        role = runner.schedules[0].history[-1].role
         out.setdefault(role, []).append(time.perf_counter() - start)
     return out
 

@@ -139,7 +139,7 @@ def trainer_iterations(
     if stages is not None:
         _instrument(trainer, hooks, acc)
     trainer.train()
-    roles = [rec["role"] for rec in hooks["detector"].history]
+    roles = [rec.role for rec in hooks["detector"].history]
     out: dict[str, list[float]] = {"store": [], "test": []}
     # the first iteration (warm-up, no start stamp) is dropped; iteration i lasts t_i - t_{i-1}
     for i in range(2, len(stamp.times)):

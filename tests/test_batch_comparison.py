@@ -89,7 +89,7 @@ class TestNumerics:
             det(make_batch(policy, g))
         assert "degenerate change test" in caplog.text
         rec = det.history[-1]
-        assert rec["role"] == "test" and math.isfinite(rec["pvalue"]) and rec["ess"] < 2
+        assert rec.role == "test" and math.isfinite(rec.pvalue) and rec.ess < 2
 
     @pytest.mark.parametrize("log_scale, shift", [(math.log(1e-4), 1e3), (0.0, 1e7), (math.log(1e-4), 1e30)],
                              ids=["tiny_scale_far", "ratio_1e7", "beyond_float32"])
@@ -139,7 +139,7 @@ class TestNumerics:
         det(good)
         with pytest.raises(ValueError, match="NaN or inf"):  # at once, in a store iteration
             det(broken)
-        assert len(det.history) == 1 and all(math.isfinite(r["mean_return"]) for r in det.history)
+        assert len(det.history) == 1 and all(math.isfinite(r.mean_return) for r in det.history)
         idle = make_detector(policy, regime_lr=None, activation=100)
         with pytest.raises(ValueError, match="NaN or inf"):  # and before the detector is armed
             idle(broken)

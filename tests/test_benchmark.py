@@ -76,7 +76,7 @@ def test_plain_observer_equals_returns_test_and_cusum_by_hand():
                 if cusum.update(i, res.reject):
                     alarms.append(i)
         assert plain.alarms()[j] == alarms
-        assert [(r["iteration"], r["reject"]) for r in plain.schedules[j].history if r["role"] == "test"] == rejects
+        assert [(r.iteration, r.reject) for r in plain.schedules[j].history if r.role == "test"] == rejects
     assert any(plain.alarms())
 
 

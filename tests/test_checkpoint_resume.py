@@ -109,7 +109,7 @@ class TestCheckpointResume:
     def test_resume_is_the_uninterrupted_run(self, tmp_path, fast, stop_after):
         ref = _uninterrupted(fast)
         assert ref["detections"] == [7]  # the scenario detects, after the stop at 6 and before 9
-        assert ref["history"][11]["role"] == "store"  # re-armed after rearm_after = 4
+        assert ref["history"][11].role == "store"  # re-armed after rearm_after = 4
         _assert_same(_interrupted(tmp_path, fast, stop_after), ref)
 
     def test_rng_state_is_what_makes_it_exact(self, tmp_path, monkeypatch):

@@ -416,9 +416,9 @@ def schedules(device):
 
     def run():
         s = NSDSchedule(window=2, threshold=2, activation="auto", convergence_window=4, convergence_rtol=0.5)
-        records = [s.begin_iteration(mean_return=float(r) - 100.0)["role"] for r in returns[:12]]
+        records = [s.begin_iteration(mean_return=float(r) - 100.0).role for r in returns[:12]]
         stream = StreamingSchedule(PageHinkleyDetector, {"threshold": 5.0, "min_instances": 5}, activation=5, scale=1.0)
-        alarms = [stream.update(r)["alarm"] for r in returns]
+        alarms = [stream.update(r).alarm for r in returns]
         cal = PageHinkleyDetector.calibrate(50.0, reference=returns[:30], num_streams=8, max_iter=4)
         return records, alarms, cal.value, cal.arl0
 

@@ -94,7 +94,7 @@ class TestAlgorithm1:
         roles = []
         for i in range(7):
             det(batch(policy, seed=i))
-            roles.append(det.history[-1]["role"])
+            roles.append(det.history[-1].role)
         assert roles == ["idle", "store", "store", "test", "test", "store", "store"]
         assert opt.param_groups[0]["lr"] == 1e-5
         # the store iterations keep a snapshot of (D_i, θ_i); tested ones are released
@@ -115,11 +115,11 @@ class TestAlgorithm1:
         assert calls == [3]
         assert not opt.state  # moments and step count erased
         assert opt.param_groups[0]["lr"] == 5e-3
-        assert det.history[-1]["alarm"] and det.history[-1]["pvalue"] < 0.05
+        assert det.history[-1].alarm and det.history[-1].pvalue < 0.05
         # adaptation: idle until rearm_after iterations have passed, then armed at regime lr
         for i in range(4, 8):
             det(batch(policy, shift=5.0, seed=i))
-        assert [r["role"] for r in det.history[4:8]] == ["idle", "idle", "idle", "store"]
+        assert [r.role for r in det.history[4:8]] == ["idle", "idle", "idle", "store"]
         assert opt.param_groups[0]["lr"] == 1e-5
 
     def test_the_users_batch_is_left_as_it_was(self, make_policy_small, make_batch, detector):
@@ -135,7 +135,7 @@ class TestAlgorithm1:
         new = make_batch(policy, 3, n=N, t=T)
         before = new.clone()
         det(new)
-        assert det.history[-1]["role"] == "test" and "loc" in before.keys()
+        assert det.history[-1].role == "test" and "loc" in before.keys()
         assert set(new.keys(True)) == set(before.keys(True))
         assert all(torch.equal(new[k], before[k]) for k in before.keys(True, True))
 
@@ -144,22 +144,22 @@ class TestAlgorithm1:
         det, _ = detector(policy, activation=0, threshold=3, alpha=0.05)
         for i in range(24):
             det(batch(policy, seed=100 + i))
-        tested = [r for r in det.history if r["role"] == "test"]
+        tested = [r for r in det.history if r.role == "test"]
         assert len(tested) == 12 and not det.detections
-        assert all(0.0 <= r["pvalue"] <= 1.0 for r in tested)
+        assert all(0.0 <= r.pvalue <= 1.0 for r in tested)
         # identical policies in both batches: π_μ = π_b, every weight is 1, ESS = N
-        assert tested[0]["ess"] == pytest.approx(N, rel=1e-6)
+        assert tested[0].ess == pytest.approx(N, rel=1e-6)
 
     def test_auto_activation_waits_for_convergence(self, make_policy_small, batch, detector):
         policy = make_policy_small()
         det, _ = detector(policy, activation="auto", convergence_window=4, convergence_rtol=1e-9)
         for i in range(6):
             det(batch(policy, shift=float(i), seed=i))  # returns keep moving: never converged
-        assert all(r["role"] == "idle" for r in det.history)
+        assert all(r.role == "idle" for r in det.history)
         det2, _ = detector(policy, activation="auto", convergence_window=4, convergence_rtol=0.5)
         for i in range(6):
             det2(batch(policy, seed=0))  # the same batch: converged after 4 iterations
-        assert [r["role"] for r in det2.history] == ["idle"] * 3 + ["store"] * 2 + ["test"]
+        assert [r.role for r in det2.history] == ["idle"] * 3 + ["store"] * 2 + ["test"]
 
     def test_state_dict_round_trip(self, make_policy_small, batch, detector):
         policy = make_policy_small()
@@ -200,7 +200,7 @@ class TestInTrainer:
         det.register(trainer)
         assert det.optimizer is trainer.optimizer and det.adaptation.adapt_lrs == [[5e-3]]
         trainer.train()
-        assert [r["role"] for r in det.history] == ["idle", "store", "store", "test", "test", "store"]
+        assert [r.role for r in det.history] == ["idle", "store", "store", "test", "test", "store"]
         assert "nsd_m" in trainer._log_dict and "nsd_pvalue" in trainer._log_dict
         assert trainer._modules["nsd_detector"] is det
 
@@ -254,14 +254,14 @@ class TestStatisticalValidity:
         det = make_detector(policy, regime_lr=None, alpha=alpha, threshold=k_thr, activation=0, rearm_after=1,
                             num_resamples=100, seed=1)
         _drive(make_batch, det, policy, torch.Generator().manual_seed(2), 700)
-        tests = [r for r in det.history if r["role"] == "test"]
+        tests = [r for r in det.history if r.role == "test"]
         runs, n = [], 0
         for r in tests:  # re-armed right after each alarm: consecutive runs are independent
             n += 1
-            if r["alarm"]:
+            if r.alarm:
                 runs.append(n)
                 n = 0
-        size = sum(r["reject"] for r in tests) / len(tests)
+        size = sum(r.reject for r in tests) / len(tests)
         mean = sum(runs) / len(runs)
         se = math.sqrt(sum((x - mean) ** 2 for x in runs) / (len(runs) - 1) / len(runs))
         theory = arl0(k_thr, alpha)

@@ -173,7 +173,7 @@ def _run(det, collector, clock=None):
         if clock is not None:
             clock.step_clock()
     collector.shutdown()
-    return [r for r in det.history if r["role"] == "test"]
+    return [r for r in det.history if r.role == "test"]
 
 
 class TestDetectorLayouts:
@@ -187,7 +187,7 @@ class TestDetectorLayouts:
             return _run(_det(policy, window=2, activation=1, layout=layout), col)
 
         auto, rows = run("auto"), run("rows")
-        assert len(auto) == 3 and [r["pvalue"] for r in auto] == [r["pvalue"] for r in rows]
+        assert len(auto) == 3 and [r.pvalue for r in auto] == [r.pvalue for r in rows]
 
     def test_flat_single_env_batches(self):
         torch.manual_seed(0)
@@ -199,7 +199,7 @@ class TestDetectorLayouts:
             tests = _run(_det(policy, window=2, activation=1), col)
         assert len(tests) == 3
         for r in tests:  # five whole 20-step episodes a batch
-            assert r["episodes"] == r["episodes_old"] == 5 and 0.0 <= r["pvalue"] <= 1.0 and r["ess"] > 1
+            assert r.episodes == r.episodes_old == 5 and 0.0 <= r.pvalue <= 1.0 and r.ess > 1
 
     def test_trajs_per_batch_collector(self):
         torch.manual_seed(0)
@@ -210,7 +210,7 @@ class TestDetectorLayouts:
             col = Collector(env, policy, frames_per_batch=40, trajs_per_batch=12, total_frames=12 * 10 * 6,
                             auto_register_policy_transforms=False)
         tests = _run(_det(policy, window=2, activation=1), col)
-        assert len(tests) >= 2 and all(r["episodes"] == 12 and 0.0 <= r["pvalue"] <= 1.0 for r in tests)
+        assert len(tests) >= 2 and all(r.episodes == 12 and 0.0 <= r.pvalue <= 1.0 for r in tests)
 
     def test_too_few_episodes_warn_and_stay_out_of_the_cusum(self):
         # 2 envs, 30-step episodes, 16-step batches: 0 or 2 episodes complete per batch
@@ -221,7 +221,7 @@ class TestDetectorLayouts:
         det = _det(policy, window=2, activation=0, threshold=1, min_episodes=3)
         with pytest.warns(UserWarning, match="skipped"):
             tests = _run(det, col)
-        assert tests and all(r["insufficient"] and r["degenerate"] and "pvalue" not in r for r in tests)
+        assert tests and all(r.insufficient and r.degenerate and r.pvalue is None for r in tests)
         assert det.cusum.statistic == 0 and det.detections == []
 
     def test_checkpoint_keeps_pending_fragments(self):
@@ -293,8 +293,8 @@ def _ppo(iterations, *, drift=None, in_keys=("reward",), layout="auto", seed=0, 
 
 
 def _rejection_rate(det):
-    tests = [r for r in det.history if r["role"] == "test" and not r["degenerate"]]
-    return tests, sum(r["reject"] for r in tests) / max(len(tests), 1)
+    tests = [r for r in det.history if r.role == "test" and not r.degenerate]
+    return tests, sum(r.reject for r in tests) / max(len(tests), 1)
 
 
 @pytest.mark.slow
@@ -305,7 +305,7 @@ def test_ppo_without_drift_rejects_at_level_alpha_and_never_alarms():
     sd = math.sqrt(0.05 * 0.95 / len(tests))
     assert abs(rate - 0.05) <= 3 * sd, rate
     assert det.detections == []  # ARL0 of K=3 at alpha=0.05: 8040 tests
-    assert min(r["episodes"] for r in tests) >= 5 and sum(r["episodes"] for r in tests) >= 15 * len(tests)
+    assert min(r.episodes for r in tests) >= 5 and sum(r.episodes for r in tests) >= 15 * len(tests)
 
 
 @pytest.mark.slow

@@ -31,9 +31,9 @@ def test_returns_test_gives_the_pvalue_of_returns_change_test_by_hand():
     policy, batches = _batches()
     det = _run(policy, batches, test="returns")
     rec = det.history[2]
-    assert rec["role"] == "test"
+    assert rec.role == "test"
     by_hand = returns_change_test(batches[2], batches[0], num_resamples=200, generator=torch.Generator().manual_seed(5))
-    assert rec["pvalue"] == by_hand.pvalue and rec["statistic"] == by_hand.statistic
+    assert rec.pvalue == by_hand.pvalue and rec.statistic == by_hand.statistic
 
 
 def test_default_is_nsd_rl_and_a_callable_is_called_with_change_tests_signature():
@@ -41,7 +41,7 @@ def test_default_is_nsd_rl_and_a_callable_is_called_with_change_tests_signature(
     default = _run(policy, batches)
     named = _run(policy, batches, test="nsd_rl")
     assert default.change_test is change_test
-    assert default.history[2]["pvalue"] == named.history[2]["pvalue"]
+    assert default.history[2].pvalue == named.history[2].pvalue
     calls = []
 
     def spy(*args, **kwargs):
@@ -49,7 +49,7 @@ def test_default_is_nsd_rl_and_a_callable_is_called_with_change_tests_signature(
         return change_test(*args, **kwargs)
 
     spied = _run(policy, batches, test=spy)
-    assert spied.history[2]["pvalue"] == default.history[2]["pvalue"]
+    assert spied.history[2].pvalue == default.history[2].pvalue
     assert calls == [(5, ["action_key", "alpha", "estimator", "generator", "num_resamples"])]
 
 

@@ -29,12 +29,12 @@ def drive(sched: NSDSchedule, iterations: int, reject=lambda i: True, store=lamb
     for i in range(iterations):
         rec = sched.begin_iteration(returns(i))
         ref = None
-        if rec["role"] == "store" and store(i):
+        if rec.role == "store" and store(i):
             sched.store(f"D_{i}")
-        elif rec["role"] == "test":
+        elif rec.role == "test":
             ref = sched.reference()
-        sched.end_iteration(rec, (REJECT if reject(i) else ACCEPT) if rec["role"] == "test" else None)
-        out.append((rec["role"], ref))
+        sched.end_iteration(rec, (REJECT if reject(i) else ACCEPT) if rec.role == "test" else None)
+        out.append((rec.role, ref))
     return out
 
 
@@ -48,21 +48,21 @@ class TestRoles:
                                        "idle", "idle", "idle", "store", "idle", "test", "test"]
         assert [ref for _, ref in out][5:7] == ["D_2", "D_2"] and [ref for _, ref in out][12:] == ["D_10", "D_10"]
         assert s.detections == [6, 13] and s.num_stored == 0  # an alarm drops the reference
-        assert s.history[2]["half"] == "idle" and s.history[3]["half"] == "store" and s.history[3]["role"] == "idle"
-        assert s.history[2]["iteration"] == 2 and s.phase == "adapting"
+        assert s.history[2].half == "idle" and s.history[3].half == "store" and s.history[3].role == "idle"
+        assert s.history[2].iteration == 2 and s.phase == "adapting"
 
     def test_the_pre_arming_store_runs_no_arming_callback(self):
         armed = []
         s = NSDSchedule(window=2, activation=3, reference="fixed", on_arm=[armed.append])
         s.end_iteration(s.begin_iteration(-1.0))
         rec = s.begin_iteration(-1.0)
-        assert rec["role"] == "idle"
+        assert rec.role == "idle"
         s.end_iteration(rec)
         rec = s.begin_iteration(-1.0)
-        assert rec["role"] == "store" and s.phase == "warmup" and armed == []
+        assert rec.role == "store" and s.phase == "warmup" and armed == []
         s.store("D_2")
         s.end_iteration(rec)
-        assert s.begin_iteration(-1.0)["role"] == "idle" and armed == [3] and s.stored_iterations == [2]
+        assert s.begin_iteration(-1.0).role == "idle" and armed == [3] and s.stored_iterations == [2]
 
     def test_lag_zero_takes_the_batch_of_activation(self):
         s = NSDSchedule(window=2, threshold=2, activation=2, reference="fixed", reference_lag=0)
@@ -97,7 +97,7 @@ class TestRoles:
         out = drive(s, 6, store=lambda i: False)  # the engine never stores
         # asked at ī − 1 and at every store-half iteration while none is held; the tests are idle
         assert [r for r, _ in out] == ["idle", "store", "store", "store", "idle", "idle"]
-        assert s.detections == [] and [h["half"] for h in s.history[2:]] == ["store", "store", "test", "test"]
+        assert s.detections == [] and [h.half for h in s.history[2:]] == ["store", "store", "test", "test"]
         with pytest.raises(RuntimeError):
             s.reference()
 
@@ -105,7 +105,7 @@ class TestRoles:
         s = NSDSchedule(window=2, threshold=2, activation=1)
         out = drive(s, 8)
         assert [r for r, _ in out] == ["idle", "store", "store", "test", "test", "idle", "idle", "idle"]
-        assert [ref for _, ref in out][3:5] == ["D_1", "D_2"] and all("half" not in h for h in s.history)
+        assert [ref for _, ref in out][3:5] == ["D_1", "D_2"] and all(h.half is None for h in s.history)
         assert "reference" not in s.state_dict()
 
     def test_store_and_reference_refuse_the_wrong_iterations(self):
@@ -130,7 +130,7 @@ def test_checkpoint_round_trip_of_the_schedule():
     first = NSDSchedule(**kw)
     head = drive(first, 5, reject)  # the reference D_2 is held
     state = first.state_dict(lambda p: {"payload": p})
-    assert state["reference"] == {"mode": "fixed", "lag": 1} and list(state["stored"]) == [2]
+    assert state["rule"]["reference"] == {"mode": "fixed", "lag": 1} and list(state["rule"]["stored"]) == [2]
     resumed = NSDSchedule(**kw)
     resumed.load_state_dict(state, lambda v: v["payload"])
     assert head + drive(resumed, 11, reject=lambda i: reject(i + 5)) == expected
@@ -208,8 +208,8 @@ def test_the_hook_sees_a_step_at_activation_that_the_previous_batches_miss(veloc
         previous.step(batch)
         fixed.step(batch)
     assert previous.detections == [] and fixed.detections == [6]
-    assert [r["role"] for r in fixed.history] == ["idle", "idle", "store", "idle", "idle", "test", "test"]
-    assert all(r["pvalue"] < 0.05 for r in fixed.history if r["role"] == "test")
+    assert [r.role for r in fixed.history] == ["idle", "idle", "store", "idle", "idle", "test", "test"]
+    assert all(r.pvalue < 0.05 for r in fixed.history if r.role == "test")
     assert fixed.schedule.num_stored == 0  # the alarm dropped the reference
 
 
@@ -226,7 +226,7 @@ def test_the_hook_resumes_from_a_checkpoint_with_its_reference(velocity_step_bat
     assert resumed.schedule.stored_iterations == [2]
     for batch in batches[5:]:
         resumed.step(batch)
-    assert [r.get("pvalue") for r in resumed.history] == [r.get("pvalue") for r in full.history]
+    assert [r.pvalue for r in resumed.history] == [r.pvalue for r in full.history]
     assert resumed.detections == full.detections == [6]
     with pytest.raises(ValueError, match="reference"):
         _hook(policy).load_state_dict(first.state_dict())
@@ -250,8 +250,8 @@ def test_the_seed_engine_with_a_fixed_reference_is_the_observer_with_the_engines
     assert [r.detections for r in results] == observer.alarms()
     assert sum(map(len, observer.alarms())) >= 3  # alarms and re-armings happen
     for sched, obs in zip(runner.schedules, observer.schedules):
-        assert [h["role"] for h in sched.history] == [h["role"] for h in obs.history]
-        assert [h.get("pvalue") for h in sched.history] == [h.get("pvalue") for h in obs.history]
+        assert [h.role for h in sched.history] == [h.role for h in obs.history]
+        assert [h.pvalue for h in sched.history] == [h.pvalue for h in obs.history]
         assert sched.reference_mode == "fixed"
 
 
@@ -296,9 +296,9 @@ class _OracleFixedReferenceObserver:
             rec = sched.begin_iteration(float(batch["returns"][j]))
             if len(sched.detections) != self._alarms_seen[j]:
                 self._alarms_seen[j], self.refs[j] = len(sched.detections), None
-            if rec["role"] == "store" and self.refs[j] is None:
+            if rec.role == "store" and self.refs[j] is None:
                 self._take(runner, batch, j)
-            elif rec["role"] == "test" and self.refs[j] is not None:
+            elif rec.role == "test" and self.refs[j] is not None:
                 testing.append(j)
             records.append(rec)
         results = {}
@@ -307,7 +307,7 @@ class _OracleFixedReferenceObserver:
                                        generators=[self.generators[j] for j in testing])
             results = dict(zip(testing, res))
         for j, (sched, rec) in enumerate(zip(self.schedules, records)):
-            if rec["role"] == "test" and j not in results:
+            if rec.role == "test" and j not in results:
                 sched.end_iteration(rec, skipped="no reference")
             else:
                 sched.end_iteration(rec, results.get(j))
@@ -332,5 +332,5 @@ def test_the_observer_over_the_schedule_alarms_as_before(lag):
     runner.run()
     assert (new.alarms(), new.reference_iterations) == (old.alarms(), old.reference_iterations) == OBSERVED[lag]
     for a, b in zip(new.schedules, old.schedules):
-        assert [h.get("pvalue") for h in a.history] == [h.get("pvalue") for h in b.history]
-        assert [h["m"] for h in a.history] == [h["m"] for h in b.history]
+        assert [h.pvalue for h in a.history] == [h.pvalue for h in b.history]
+        assert [h.m for h in a.history] == [h.m for h in b.history]

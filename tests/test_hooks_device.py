@@ -66,4 +66,4 @@ def test_a_detection_step_makes_every_tensor_on_the_batchs_device(name):
     assert _plain(ref[0]) == _plain(got[0])
     assert _plain(ref[1]) == _plain(got[1])
     assert all(torch.equal(a, b) for a, b in zip(ref[2], got[2]))
-    assert any(r.get("role") == "test" or r.get("value") is not None for r in ref[1])  # it tested
+    assert any(r.role == "test" or r.value is not None for r in ref[1])  # it tested

@@ -18,11 +18,11 @@ def _drive(s, rejects, ess=100.0):
     for _ in range(len(rejects)):
         rec = s.begin_iteration(0.0)
         res = None
-        if rec["role"] == "store":
-            s.store(rec["iteration"])
-        elif rec["role"] == "test":
-            assert s.reference() == rec["iteration"] - s.window  # the payload stored at i - k
-            res = _result(rejects[rec["iteration"]], ess)
+        if rec.role == "store":
+            s.store(rec.iteration)
+        elif rec.role == "test":
+            assert s.reference() == rec.iteration - s.window  # the payload stored at i - k
+            res = _result(rejects[rec.iteration], ess)
         s.end_iteration(rec, res)
     return s
 
@@ -30,7 +30,7 @@ def _drive(s, rejects, ess=100.0):
 class TestSchedule:
     def test_roles_store_test_and_alarm(self):
         s = _drive(NSDSchedule(window=2, threshold=2, activation=3, rearm_after=5), [True] * 16)
-        roles = [r["role"] for r in s.history]
+        roles = [r.role for r in s.history]
         assert roles[:8] == ["idle"] * 3 + ["store", "store", "test", "test", "idle"]
         assert s.detections[0] == 6
         # re-armed 5 iterations after the alarm: store 11, 12, test 13 (alarm needs two rejections)
@@ -46,20 +46,20 @@ class TestSchedule:
         s = NSDSchedule(window=2, threshold=1, activation=0)
         with caplog.at_level(logging.WARNING):
             _drive(s, [True] * 8, ess=MIN_EFFECTIVE_SAMPLE_SIZE / 2)
-        assert s.detections == [] and all(r.get("degenerate") for r in s.history if r["role"] == "test")
+        assert s.detections == [] and all(r.degenerate for r in s.history if r.role == "test")
         assert "degenerate" in caplog.text
 
     def test_skipped_tests_do_not_enter_the_cusum_and_no_mean_is_not_a_return(self):
         s = NSDSchedule(window=2, threshold=1, activation=0)
         for _ in range(4):
             rec = s.begin_iteration(None)
-            if rec["role"] == "store":
+            if rec.role == "store":
                 s.store(None)
-            elif rec["role"] == "test":
+            elif rec.role == "test":
                 s.reference()
-            s.end_iteration(rec, skipped="too few complete episodes" if rec["role"] == "test" else None)
-        tests = [r for r in s.history if r["role"] == "test"]
-        assert len(tests) == 2 and all(r["skipped"] and r["degenerate"] for r in tests)
+            s.end_iteration(rec, skipped="too few complete episodes" if rec.role == "test" else None)
+        tests = [r for r in s.history if r.role == "test"]
+        assert len(tests) == 2 and all(r.skipped and r.degenerate for r in tests)
         assert s.detections == [] and s.returns == [] and s.cusum.statistic == 0
 
     def test_misuse_raises(self):
@@ -84,10 +84,10 @@ class TestSchedule:
         s = NSDSchedule(window=2, activation="auto", convergence_window=4, convergence_rtol=0.01)
         for r in [-500.0, -300.0, -200.0, -100.0, -100.0, -100.0, -100.0, -100.0]:
             rec = s.begin_iteration(r)
-            if rec["role"] == "store":
+            if rec.role == "store":
                 s.store(None)
-            s.end_iteration(rec, _result(False) if rec["role"] == "test" else None)
-        first_store = next(r["iteration"] for r in s.history if r["role"] == "store")
+            s.end_iteration(rec, _result(False) if rec.role == "test" else None)
+        first_store = next(r.iteration for r in s.history if r.role == "store")
         assert first_store == 6  # the first iteration whose last 4 returns ([-100] * 4) have equal halves
 
     def test_state_dict_round_trip(self):
@@ -108,9 +108,9 @@ class TestSchedule:
             while not s.detections:
                 rec = s.begin_iteration(0.0)
                 res = None
-                if rec["role"] == "store":
+                if rec.role == "store":
                     s.store(None)
-                elif rec["role"] == "test":
+                elif rec.role == "test":
                     s.reference()
                     tests += 1
                     res = _result(rng.random() < alpha)

@@ -119,10 +119,10 @@ def test_change_tests_equal_one_test_change_test():
     for j, seed in enumerate(seeds):
         det = runner.schedules[j]
         gen = torch.Generator().manual_seed(seed)
-        tests = [r for r in det.history if r["role"] == "test"]
+        tests = [r for r in det.history if r.role == "test"]
         assert tests, "the schedule must contain tests"
         for rec in tests:
-            i = rec["iteration"]
+            i = rec.iteration
             new, old = runner.batches[i], runner.batches[i - k]
             ref = change_test(
                 runner.policies[j], _seed_td(new, j),
@@ -130,9 +130,9 @@ def test_change_tests_equal_one_test_change_test():
                 _seed_td(old, j), TensorDict.from_module(_policy_with(runner, j, old["params"])).data,
                 estimator=runner.estimator, alpha=cfg.alpha, num_resamples=cfg.num_resamples, generator=gen,
             )
-            assert rec["pvalue"] == pytest.approx(ref.pvalue, abs=1e-12)
-            assert rec["statistic"] == pytest.approx(ref.statistic, rel=1e-4, abs=1e-6)
-            assert rec["estimate_new"] == pytest.approx(ref.estimate_new, rel=1e-4, abs=1e-6)
+            assert rec.pvalue == pytest.approx(ref.pvalue, abs=1e-12)
+            assert rec.statistic == pytest.approx(ref.statistic, rel=1e-4, abs=1e-6)
+            assert rec.estimate_new == pytest.approx(ref.estimate_new, rel=1e-4, abs=1e-6)
 
 
 def test_a_seed_does_not_depend_on_its_batch_mates():
@@ -264,5 +264,5 @@ def test_a_rollout_that_stops_once_every_trajectory_ended_learns_and_tests_as_st
     for pa, pb in zip(a.policies, b.policies):
         for (name, x), (_, y) in zip(pa.named_parameters(), pb.named_parameters()):
             assert torch.equal(x, y), name
-    tests = [r for s in a.schedules for r in s.history if r["role"] == "test"]
+    tests = [r for s in a.schedules for r in s.history if r.role == "test"]
     assert tests and [s.history for s in a.schedules] == [s.history for s in b.schedules]

@@ -26,7 +26,7 @@ def _trace(runner):
     out = {"returns": [list(r) for r in runner.returns],
            "params": [{k: v.detach().cpu().clone() for k, v in p.named_parameters()} for p in runner.policies]}
     out["history"] = [
-        [{k: v for k, v in rec.items() if isinstance(v, (int, float, str, bool, type(None)))} for rec in s.history]
+        [{k: v for k, v in rec.to_dict().items() if isinstance(v, (int, float, str, bool, type(None)))} for rec in s.history]
         if s is not None else None for s in runner.schedules
     ]
     return out
@@ -50,7 +50,7 @@ def test_an_iteration_makes_every_tensor_on_the_runners_device(cfg):
     with torch.device("meta"):  # a tensor made without its device would be a meta tensor
         runner.run()
     _assert_same(_trace(ref), _trace(runner))
-    tested = [r for s in ref.schedules if s is not None for r in s.history if r["role"] == "test"]
+    tested = [r for s in ref.schedules if s is not None for r in s.history if r.role == "test"]
     assert not cfg.detector or tested  # the change tests ran
 
 

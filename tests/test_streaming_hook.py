@@ -67,12 +67,12 @@ def test_detects_the_reward_step_after_its_onset_and_resets_adam():
     assert first <= ONSET + 4
     assert seen[0] == (first, 0, 5e-3)  # Adam's moments erased, the adaptation learning rate restored
     assert state_sizes[first - 1] > 0 and state_sizes[first] == 0
-    assert [r["lr"] for r in det.history[2:first]] == [1e-5] * (first - 2)  # the regime lr while armed
+    assert [r.lr for r in det.history[2:first]] == [1e-5] * (first - 2)  # the regime lr while armed
     assert [log["streaming_alarm"] for log in logs].index(1.0) == first
     assert "streaming_value" not in logs[0] and "streaming_value" in logs[2]
     # σ: the standard error of the mean return of the last batch before ī = 2
     assert det.schedule.scale == pytest.approx(sems[1], rel=1e-6) and sems[1] != pytest.approx(sems[2], rel=1e-3)
-    assert det.history[3]["value"] == pytest.approx(det.history[3]["mean_return"] / sems[1], rel=1e-6)
+    assert det.history[3].value == pytest.approx(det.history[3].mean_return / sems[1], rel=1e-6)
 
 
 def test_no_alarm_without_a_change():
@@ -82,7 +82,7 @@ def test_no_alarm_without_a_change():
     for batch in collector:
         det.step(batch)
         drift.step_clock()
-    assert det.detections == [] and det.history[-1]["phase"] == "armed"
+    assert det.detections == [] and det.history[-1].phase == "armed"
 
 
 def test_episodes_spanning_batches_and_too_few_episodes():
@@ -93,9 +93,9 @@ def test_episodes_spanning_batches_and_too_few_episodes():
             det.step(batch)
     assert len([w for w in record if "min_episodes" in str(w.message)]) == 1  # warned once
     # episodes of 20 steps, batches of 10: they complete in every second batch
-    assert [r["episodes"] for r in det.history] == [0, 16, 0, 16, 0, 16]
-    assert [r["value"] is None for r in det.history] == [True, False] * 3
-    assert det.history[0]["skipped"].startswith("0 complete episodes")
+    assert [r.episodes for r in det.history] == [0, 16, 0, 16, 0, 16]
+    assert [r.value is None for r in det.history] == [True, False] * 3
+    assert det.history[0].skipped.startswith("0 complete episodes")
 
 
 def test_target_arl0_calibrates_on_unit_noise():
@@ -166,7 +166,7 @@ def test_checkpoint_resume_continues_identically():
         assert opt.param_groups[0]["lr"] == part._current_lr()  # the learning rate of the restored phase
         assert [resumed.step(b) for b in batches[9:]] == logs[9:]
     assert resumed.history == full.history and resumed.detections == full.detections
-    assert full.detections and any(r["value"] is not None for r in full.history[9:])
+    assert full.detections and any(r.value is not None for r in full.history[9:])
 
 
 def test_registers_in_a_trainer():
@@ -186,7 +186,7 @@ def test_registers_in_a_trainer():
     det.register(trainer)
     assert det.optimizer is opt and det.adaptation.adapt_lrs == [[5e-3]]
     trainer.train()
-    assert len(det.history) == iterations and [r["phase"] for r in det.history] == ["warmup"] + ["armed"] * 4
+    assert len(det.history) == iterations and [r.phase for r in det.history] == ["warmup"] + ["armed"] * 4
     assert opt.param_groups[0]["lr"] == 1e-5
     assert "streaming_value" in trainer._log_dict and "streaming_alarm" in trainer._log_dict
     assert trainer._modules["streaming_detector"] is det

@@ -120,8 +120,8 @@ def test_schedule_equals_river_by_hand(wrapper, river_cls, params, activation):
     assert sched.detections == on_alarm == expected
     assert len(expected) >= 2 and any(i >= 40 for i in expected)
     assert on_arm == [activation] + [i + 9 for i in expected if i + 9 < len(means)]
-    assert [r["iteration"] for r in records if r["alarm"]] == expected
-    assert all(r["value"] is None for r in records[:activation])
+    assert [r.iteration for r in records if r.alarm] == expected
+    assert all(r.value is None for r in records[:activation])
     assert sched.scale == (sems[activation - 1] if activation else sems[0])
     assert records == sched.history
 
@@ -129,11 +129,11 @@ def test_schedule_equals_river_by_hand(wrapper, river_cls, params, activation):
 def test_given_scale_and_phases():
     means, _ = _stream(n=40, onset=20, shift=6.0)
     sched = StreamingSchedule(PageHinkleyDetector, PH, activation=3, rearm_after=5, scale=3.0)
-    phases = [sched.update(m)["phase"] for m in means]
+    phases = [sched.update(m).phase for m in means]
     first = sched.detections[0]
     assert phases[:3] == ["warmup"] * 3 and phases[3:first] == ["armed"] * (first - 3)
     assert phases[first:first + 5] == ["adapting"] * 5 and phases[first + 5] == "armed"
-    assert sched.history[4]["value"] == pytest.approx(means[4] / 3.0)
+    assert sched.history[4].value == pytest.approx(means[4] / 3.0)
 
 
 def test_skipped_iterations_feed_nothing_and_the_scale_is_the_last_one_given():
@@ -141,9 +141,9 @@ def test_skipped_iterations_feed_nothing_and_the_scale_is_the_last_one_given():
     sched.update(1.0, noise_scale=2.0)
     sched.update(None, skipped="too few complete episodes")
     rec = sched.update(None)
-    assert rec["value"] is None and sched.history[1]["skipped"] == "too few complete episodes"
+    assert rec.value is None and sched.history[1].skipped == "too few complete episodes"
     rec = sched.update(10.0, noise_scale=7.0)  # the last scale before ī = 3 was iteration 0's
-    assert sched.scale == 2.0 and rec["value"] == 5.0 and sched.detector.n_seen == 1
+    assert sched.scale == 2.0 and rec.value == 5.0 and sched.detector.n_seen == 1
 
 
 def test_state_dict_round_trip_continues_identically():

@@ -204,7 +204,7 @@ class TestInTrainer:
         rows_ref, params_ref, hist_ref = results[False]
         assert [r["mean_return"] for r in rows_fast] == [r["mean_return"] for r in rows_ref]
         assert [r["drift"] for r in rows_fast] == [r["drift"] for r in rows_ref] == pytest.approx([0, 0, 1, 2])
-        assert [h.get("pvalue") for h in hist_fast] == [h.get("pvalue") for h in hist_ref]
+        assert [h.pvalue for h in hist_fast] == [h.pvalue for h in hist_ref]
         for p, q in zip(params_fast, params_ref):
             assert torch.equal(p, q)
 

@@ -32,7 +32,7 @@ def test_csv_logger_gets_one_row_per_iteration(tmp_path):
     assert len(_rows(tmp_path, "nsd_m")) == iterations
     assert len(_rows(tmp_path, "nsd_alarm")) == iterations
     assert len(_rows(tmp_path, "mean_return")) == iterations
-    tests = sum(r["role"] == "test" for r in hooks["detector"].history)
+    tests = sum(r.role == "test" for r in hooks["detector"].history)
     assert tests == 2 and len(_rows(tmp_path, "nsd_pvalue")) == tests
 
 

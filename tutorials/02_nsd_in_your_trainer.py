@@ -7,7 +7,7 @@
 #       extension: .py
 #       format_name: percent
 #       format_version: '1.3'
-#       jupytext_version: 1.19.7
+#       jupytext_version: 1.19.8
 #   kernelspec:
 #     display_name: Python 3 (ipykernel)
 #     language: python
@@ -178,7 +178,7 @@ first = detector.detections[0] if detector.detections else ONSET
 print(f"{'iter':>4} {'role':>5} {'drift':>6} {'return':>9} {'m':>2} {'p-value':>8} {'ESS':>6} {'alarm':>5} {'lr':>8}")
 for row in recorder.rows[max(0, first - 2 * WINDOW): first + 3]:
     pvalue = f"{row['pvalue']:.3f}" if "pvalue" in row else ""
-    ess = f"{detector.history[row['iteration']].get('ess', float('nan')):.1f}" if "pvalue" in row else ""
+    ess = f"{detector.history[row['iteration']].ess:.1f}" if "pvalue" in row else ""
     print(f"{row['iteration']:>4} {row['role']:>5} {row['drift']:>6.2f} {row['mean_return']:>9.1f} {row['m']:>2} "
           f"{pvalue:>8} {ess:>6} {str(row['alarm']):>5} {row['lr']:>8.0e}")
 
@@ -193,10 +193,10 @@ if detector.detections:
     d = detector.detections[0]
     print("right after the alarm:", adaptations[0])
     print(f"Adam's step count seen at iterations {d}, {d + 1}: {adam_steps[d]}, {adam_steps[d + 1]}  (reset to 0, then one update)")
-    print(f"learning rate at iterations {d - 1}, {d}: {detector.history[d - 1]['lr']:.0e} -> {detector.history[d]['lr']:.0e}")
-    rearm = next((r["iteration"] for r in detector.history[d + 1:] if r["role"] != "idle"), None)
+    print(f"learning rate at iterations {d - 1}, {d}: {detector.history[d - 1].lr:.0e} -> {detector.history[d].lr:.0e}")
+    rearm = next((r.iteration for r in detector.history[d + 1:] if r.role != "idle"), None)
     print(f"re-armed at iteration {rearm} with learning rate "
-          f"{detector.history[rearm]['lr'] if rearm is not None else float('nan'):.0e}")
+          f"{detector.history[rearm].lr if rearm is not None else float('nan'):.0e}")
 else:
     print("no detection in this run")
 

@@ -305,25 +305,25 @@ h = detector.history
 first = detector.detections[0] if detector.detections else ONSET
 print(f"{'iter':>4} {'role':>5} {'drift':>6} {'episodes':>8} {'return':>8} {'p-value':>8} {'ESS':>6} {'m':>2} {'alarm':>5} {'actor lr':>8}")
 for r in h[max(0, first - WINDOW - 2): first + 3]:
-    i = r["iteration"]
-    pvalue, ess = (f"{r['pvalue']:.3f}", f"{r['ess']:.1f}") if "pvalue" in r else ("", "")
-    print(f"{i:>4} {r['role']:>5} {trace[i]['drift']:>6.2f} {r['episodes']:>8} {r['mean_return']:>8.1f} {pvalue:>8} "
-          f"{ess:>6} {r['m']:>2} {str(r['alarm']):>5} {r['lr']:>8.0e}")
+    i = r.iteration
+    pvalue, ess = (f"{r.pvalue:.3f}", f"{r.ess:.1f}") if r.pvalue is not None else ("", "")
+    print(f"{i:>4} {r.role:>5} {trace[i]['drift']:>6.2f} {r.episodes:>8} {r.mean_return:>8.1f} {pvalue:>8} "
+          f"{ess:>6} {r.m:>2} {str(r.alarm):>5} {r.lr:>8.0e}")
 
 # %%
-it = [r["iteration"] for r in h]
-tests = [r for r in h if "pvalue" in r]
+it = [r.iteration for r in h]
+tests = [r for r in h if r.pvalue is not None]
 fig, (ax1, ax2, ax3) = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
-ax1.plot(it, [r["mean_return"] for r in h], lw=1.2, label="mean return of the episodes completed in batch i")
+ax1.plot(it, [r.mean_return for r in h], lw=1.2, label="mean return of the episodes completed in batch i")
 ax1b = ax1.twinx()
 ax1b.plot(it, [t["drift"] for t in trace], color="tab:orange", lw=1, label="reward drift ν(i) per step")
 ax1b.set_ylabel("ν(i)", color="tab:orange")
-ax2.scatter([r["iteration"] for r in tests], [max(r["pvalue"], 1e-3) for r in tests], s=12,
-            c=["tab:red" if r["reject"] else "tab:blue" for r in tests], label="p-value of Te (red: rejected)")
+ax2.scatter([r.iteration for r in tests], [max(r.pvalue, 1e-3) for r in tests], s=12,
+            c=["tab:red" if r.reject else "tab:blue" for r in tests], label="p-value of Te (red: rejected)")
 ax2.axhline(ALPHA, color="tab:red", ls=":", label=f"α = {ALPHA}")
 ax2.set_yscale("log")
 # m_i restarts at 0 right after an alarm and the record holds the restarted value: draw m = K there
-ax3.step(it, [K if r["alarm"] else r["m"] for r in h], where="post", label="CUSUM m_i")
+ax3.step(it, [K if r.alarm else r.m for r in h], where="post", label="CUSUM m_i")
 ax3.axhline(K, color="tab:red", ls=":", label=f"threshold K = {K}")
 for ax in (ax1, ax2, ax3):
     ax.axvline(ONSET, ls="--", color="k", label="onset i*")
@@ -355,7 +355,7 @@ if detector.detections:
         print(f"{name:>6}: learning rate {trace[d - 1][name + '_lr']:.1e} -> {trace[d][name + '_lr']:.1e}, "
               f"Adam steps {trace[d - 1][name + '_steps']} -> {trace[d][name + '_steps']} (at iteration {d}), "
               f"then {trace[d + 1][name + '_steps'] if d + 1 < len(trace) else 'n/a'}")
-    rearm = next((r["iteration"] for r in h[d + 1:] if r["role"] != "idle"), None)
+    rearm = next((r.iteration for r in h[d + 1:] if r.role != "idle"), None)
     print(f"re-armed at iteration {rearm}" + (f" with actor learning rate {trace[rearm]['actor_lr']:.1e}" if rearm is not None else " (after the run)"))
 else:
     print("no detection in this run")

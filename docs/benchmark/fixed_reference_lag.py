@@ -24,14 +24,14 @@ if sc.target == "observation" and not sc.config_ramp:
 runner.run()
 for o in obs:
     for j, s in enumerate(seeds):
-        tests = [h for h in o.schedules[j].history if h["role"] == "test" and "ess" in h]
-        deg = sum(bool(h.get("degenerate")) for h in tests)
-        print(sc.name, o.name, "seed", s, "tests", len(tests), "degenerate", deg, "min ess %.1f" % min(h["ess"] for h in tests),
+        tests = [h for h in o.schedules[j].history if h.role == "test" and h.ess is not None]
+        deg = sum(bool(h.degenerate) for h in tests)
+        print(sc.name, o.name, "seed", s, "tests", len(tests), "degenerate", deg, "min ess %.1f" % min(h.ess for h in tests),
               "alarms", o.alarms()[j], "refs", o.reference_iterations[j])
 print("seconds %.0f" % (time.perf_counter() - t0))
 from torchrl_nsd.experiments.benchmark.metrics import score_alarms
 for o in obs:
     rows = score_alarms(o.alarms(), changes=sc.changes, activation=sc.activation, iterations=sc.iterations, horizon=50)
-    deg = sum(sum(bool(h.get("degenerate")) for h in s.history if h["role"] == "test" and "ess" in h) for s in o.schedules)
-    tot = sum(sum(1 for h in s.history if h["role"] == "test" and "ess" in h) for s in o.schedules)
+    deg = sum(sum(bool(h.degenerate) for h in s.history if h.role == "test" and h.ess is not None) for s in o.schedules)
+    tot = sum(sum(1 for h in s.history if h.role == "test" and h.ess is not None) for s in o.schedules)
     print("SUMMARY", sc.name, o.name, rows, "degenerate tests %d of %d" % (deg, tot))

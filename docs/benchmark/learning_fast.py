@@ -97,19 +97,19 @@ def collect(runner, plain, name, onset):
     rows = []
     for det, schedules in (("nsd_rl", runner.schedules), ("plain", plain.schedules)):
         for j, sched in enumerate(schedules):
-            means = {h["iteration"]: h["mean_return"] for h in sched.history}
+            means = {h.iteration: h.mean_return for h in sched.history}
             for h in sched.history:
-                if h["role"] != "test" or "estimate_new" not in h:
+                if h.role != "test" or h.estimate_new is None:
                     continue
-                i = h["iteration"]
+                i = h.iteration
                 phase = "pre" if i < onset else ("ramp" if i < onset + 2 * K_WINDOW else "plateau")
-                d = h["estimate_new"] - h["estimate_old"]
-                t = h.get("statistic", math.nan)
+                d = h.estimate_new - h.estimate_old
+                t = math.nan if h.statistic is None else h.statistic
                 rows.append(dict(
-                    run=name, det=det, seed=j, i=i, phase=phase, ess=h["ess"], degenerate=bool(h["degenerate"]),
-                    reject=bool(h["reject"]), d=d, se=abs(d / t) if t and math.isfinite(t) else math.nan,
-                    new=h["estimate_new"], old=h["estimate_old"],
-                    bias_new=h["estimate_new"] - means[i], bias_old=h["estimate_old"] - means.get(i - K_WINDOW, math.nan),
+                    run=name, det=det, seed=j, i=i, phase=phase, ess=h.ess, degenerate=bool(h.degenerate),
+                    reject=bool(h.reject), d=d, se=abs(d / t) if t and math.isfinite(t) else math.nan,
+                    new=h.estimate_new, old=h.estimate_old,
+                    bias_new=h.estimate_new - means[i], bias_old=h.estimate_old - means.get(i - K_WINDOW, math.nan),
                 ))
     return rows
 

@@ -19,10 +19,11 @@ from .policy_support import (
 )
 from .bootstrap import BootstrapTestResult, bootstrap_mean_test, welch_statistic
 from .cusum import WindowedCUSUM, arl0, expected_delay, threshold_for_arl0
-from .schedule import MIN_EFFECTIVE_SAMPLE_SIZE, NSDSchedule
+from .protocol import DecisionRule, Schedule, ScheduleDriver, ScheduleRecord, SkippedTest
+from .schedule import MIN_EFFECTIVE_SAMPLE_SIZE, NSDSchedule, WindowedCUSUMRule
 from .returns_test import episode_returns, returns_change_test
 from .streaming import ADWINDetector, CalibrationResult, PageHinkleyDetector, StreamingDetector
-from .streaming_schedule import StreamingSchedule
+from .streaming_schedule import StreamingRule, StreamingSchedule
 from .renyi import log_d2_categorical, log_d2_gaussian
 from .target_policy import optimal_target_categorical, optimal_target_gaussian
 
@@ -34,7 +35,14 @@ __all__ = [
     "CalibrationResult",
     "PageHinkleyDetector",
     "StreamingDetector",
+    "StreamingRule",
     "StreamingSchedule",
+    "DecisionRule",
+    "Schedule",
+    "ScheduleDriver",
+    "ScheduleRecord",
+    "SkippedTest",
+    "WindowedCUSUMRule",
     "episode_returns",
     "returns_change_test",
     "MIN_EFFECTIVE_SAMPLE_SIZE",

@@ -454,7 +454,7 @@ class SeedBatchedRunner:
             if sched is None:
                 continue
             records[j] = sched.begin_iteration(returns[j])
-            role = records[j]["role"]
+            role = records[j].role
             if role == "store":  # line 6: the schedule keeps seed j's batch and parameters
                 sched.store(self._payload(batch, params, j))
             elif role == "test":

@@ -45,7 +45,7 @@ class _EpisodeHook(TrainerHookBase):
         return self.schedule.detections
 
     @property
-    def history(self) -> list[dict]:
+    def history(self) -> list:
         return self.schedule.history
 
     @property
@@ -107,6 +107,19 @@ class _EpisodeHook(TrainerHookBase):
     def _current_lr(self) -> float | None:
         current = getattr(self.adaptation, "current_lr", None)
         return current() if callable(current) else None
+
+    # -- checkpointing: one shape for every schedule -----------------------------------
+    def _state_dict(self, store_fn=lambda p: p) -> dict:
+        """The schedule's state (``"schedule"``), the assembler's pending fragments and the adaptation's."""
+        state = {"schedule": self.schedule.state_dict(store_fn), "assembler": self.assembler.state_dict()}
+        if callable(getattr(self.adaptation, "state_dict", None)):
+            state["adaptation"] = self.adaptation.state_dict()
+        return state
+
+    def _load_state_dict(self, state_dict: dict, load_fn=lambda p: p) -> None:
+        self.schedule.load_state_dict(state_dict["schedule"], load_fn)
+        self.assembler.load_state_dict(state_dict["assembler"])
+        self._load_adaptation(state_dict)
 
     def _load_adaptation(self, state_dict: dict) -> None:
         """The adaptation's checkpointed state, then its learning rate set to the restored phase."""

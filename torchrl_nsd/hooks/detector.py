@@ -50,6 +50,7 @@ from .._validation import check_key, check_positive_int, check_probability, chec
 from ..adaptation import OptimizerReset
 from ..detection.change_tests import resolve_change_test
 from ..detection.policy_support import check_supported_policy
+from ..detection.protocol import ScheduleDriver, ScheduleRecord, SkippedTest
 from ..detection.schedule import NSDSchedule
 from ..estimators import PerDecisionISEstimator
 from ._episodes import LAYOUTS, _EpisodeHook
@@ -144,7 +145,7 @@ class NonStationarityDetector(_EpisodeHook):
         ...                       reset_at_each_iter=True, auto_register_policy_transforms=False)
         >>> for batch in collector:
         ...     log = detector.step(batch)
-        >>> [r["role"] for r in detector.history]
+        >>> [r.role for r in detector.history]
         ['idle', 'store', 'store', 'test', 'test', 'store']
         >>> detector.optimizer is opt, opt.param_groups[0]["lr"]
         (True, 1e-05)
@@ -206,6 +207,7 @@ class NonStationarityDetector(_EpisodeHook):
             convergence_rtol=convergence_rtol, on_arm=[adaptation.on_arm],
             on_alarm=[adaptation.on_alarm, self._notify], reference=reference, reference_lag=reference_lag,
         )
+        self.driver = ScheduleDriver([self.schedule])
         self.adaptation = adaptation
         if optimizer is not None:
             adaptation.bind(optimizer, list(policy.parameters()))
@@ -269,49 +271,48 @@ class NonStationarityDetector(_EpisodeHook):
         n = int(d_i.batch_size[0])
         # no complete episode: no mean return (the auto activation rule skips it)
         mean = self._mean_return(d_i, est.reward_key, est.done_key, est.mask_key)
-        record = self.schedule.begin_iteration(mean)
-        record["episodes"] = n
-        result = None
-        if record["role"] in ("store", "test") and n < FEW_EPISODES:
+
+        def payload(j: int):  # line 6
+            self._warn_few(n)
+            return self._snapshot(d_i), self._params().clone()
+
+        def test(indices, references, records):  # lines 9–10
+            self._warn_few(n)
+            (ref_batch, ref_params), record = references[0], records[0]
+            record.episodes_old = n_old = int(ref_batch.batch_size[0])
+            record.insufficient = min(n, n_old) < self.min_episodes
+            if record.insufficient:
+                self._warn_once(
+                    "insufficient", f"NSD-RL iteration {self.iteration}: the compared batches hold {n} and {n_old} "
+                    f"complete episodes (min_episodes={self.min_episodes}); the test is skipped and left out of "
+                    "the CUSUM (this warning is shown once; the history's records say insufficient=True)",
+                )
+                return [SkippedTest("too few complete episodes")]
+            return [self.change_test(
+                self.policy, d_i, self._params(), ref_batch, ref_params, estimator=est,
+                alpha=self.alpha, num_resamples=self.num_resamples, generator=self.generator,
+                action_key=self.action_key,
+            )]
+
+        (record,) = self.driver.step([mean], payload=payload, test=test, episodes=[n])
+        return self._log(record)
+
+    def _warn_few(self, n: int) -> None:
+        if n < FEW_EPISODES:
             self._warn_once(
                 "few", f"NSD-RL iteration {self.iteration}: the batch holds {n} complete episodes (fewer "
                 f"than {FEW_EPISODES}): a change test's effective sample size is at most that, so it has "
                 "little power; collect more episodes per batch (more envs, longer batches)",
             )
-        if record["role"] == "store":  # line 6
-            self.schedule.store((self._snapshot(d_i), self._params().clone()))
-        elif record["role"] == "test":  # lines 9–10
-            ref_batch, ref_params = self.schedule.reference()
-            n_old = int(ref_batch.batch_size[0])
-            record["episodes_old"] = n_old
-            if min(n, n_old) < self.min_episodes:
-                return self._skip(record, n, n_old)
-            result = self.change_test(
-                self.policy, d_i, self._params(), ref_batch, ref_params, estimator=est,
-                alpha=self.alpha, num_resamples=self.num_resamples, generator=self.generator,
-                action_key=self.action_key,
-            )
-            record["insufficient"] = False
-        return self._log(self.schedule.end_iteration(record, result))
-
-    def _skip(self, record: dict, n: int, n_old: int) -> dict:
-        """A test without enough complete episodes: recorded, left out of the CUSUM."""
-        self._warn_once(
-            "insufficient", f"NSD-RL iteration {self.iteration}: the compared batches hold {n} and {n_old} "
-            f"complete episodes (min_episodes={self.min_episodes}); the test is skipped and left out of the "
-            "CUSUM (this warning is shown once; the history's records say insufficient=True)",
-        )
-        record["insufficient"] = True
-        return self._log(self.schedule.end_iteration(record, skipped="too few complete episodes"))
 
     __call__ = step
 
-    def _log(self, record: dict) -> dict:
-        record["lr"] = self._current_lr()
-        out = {"nsd_m": float(record["m"]), "nsd_alarm": float(record["alarm"]), "log_pbar": False}
+    def _log(self, record: ScheduleRecord) -> dict:
+        record.lr = self._current_lr()
+        out = {"nsd_m": float(record.m), "nsd_alarm": float(record.alarm), "log_pbar": False}
         for key in ("pvalue", "statistic", "ess", "episodes"):
-            if key in record:
-                out[f"nsd_{key}"] = float(record[key])
+            if getattr(record, key) is not None:
+                out[f"nsd_{key}"] = float(getattr(record, key))
         return out
 
     def _notify(self, i: int) -> None:
@@ -320,21 +321,15 @@ class NonStationarityDetector(_EpisodeHook):
 
     # -- checkpointing ---------------------------------------------------------------
     def state_dict(self) -> dict:
-        state = self.schedule.state_dict(
+        state = self._state_dict(
             lambda bp: {"batch": bp[0], "params": bp[1], "batch_size": list(bp[0].batch_size)}
         )
         state["generator"] = self.generator.get_state()
-        state["assembler"] = self.assembler.state_dict()  # pending fragments travel with the checkpoint
-        if callable(getattr(self.adaptation, "state_dict", None)):
-            state["adaptation"] = self.adaptation.state_dict()
         return state
 
     def load_state_dict(self, state_dict: dict) -> None:
-        self.schedule.load_state_dict(
+        self._load_state_dict(
             state_dict,
             lambda v: (_as_tensordict(v["batch"], v.get("batch_size")), _as_tensordict(v["params"], [])),
         )
         self.generator.set_state(state_dict["generator"])
-        if "assembler" in state_dict:  # absent from checkpoints written before episodes were assembled
-            self.assembler.load_state_dict(state_dict["assembler"])
-        self._load_adaptation(state_dict)

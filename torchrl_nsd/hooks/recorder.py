@@ -37,8 +37,8 @@ class IterationRecorder(TrainerHookBase):
 
     def __call__(self, batch: TensorDictBase) -> dict:
         rec = self.detector.history[-1] if self.detector is not None and self.detector.history else None
-        if rec is not None and rec["iteration"] == len(self.rows):
-            ret = rec["mean_return"]  # over the detector's complete episodes, in any batch layout
+        if rec is not None and rec.iteration == len(self.rows):
+            ret = rec.mean_return  # over the detector's complete episodes, in any batch layout (nan: none)
         else:
             ret = batch_mean_return(batch, self.reward_key, self.done_key)
         row = {"iteration": len(self.rows), "mean_return": ret}
@@ -47,8 +47,8 @@ class IterationRecorder(TrainerHookBase):
             row["drift"] = float(drift.reshape(-1)[0])
         if rec is not None:
             for key in ("role", "m", "pvalue", "statistic", "reject", "ess", "alarm", "lr"):
-                if key in rec:
-                    row[key] = rec[key]
+                if getattr(rec, key) is not None:  # the fields that apply (a ScheduleRecord has them all)
+                    row[key] = getattr(rec, key)
         self.rows.append(row)
         return {"mean_return": ret, "log_pbar": True}
 

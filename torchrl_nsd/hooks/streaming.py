@@ -29,6 +29,7 @@ from tensordict import TensorDictBase
 
 from .._validation import check_key
 from ..adaptation import OptimizerReset
+from ..detection.protocol import ScheduleDriver, ScheduleRecord, SkippedTest
 from ..detection.streaming import StreamingDetector
 from ..detection.streaming_schedule import STREAMING_DETECTORS, StreamingSchedule
 from ._episodes import _EpisodeHook
@@ -149,6 +150,7 @@ class StreamingChangeDetector(_EpisodeHook):
             detector, params, target_arl0, value_scale, calibration_seed, activation=activation,
             rearm_after=rearm_after, scale=scale, on_arm=[adaptation.on_arm], on_alarm=[adaptation.on_alarm, self._notify],
         )
+        self.driver = ScheduleDriver([self.schedule])
         self.adaptation = adaptation
         if optimizer is not None:
             adaptation.bind(optimizer, self._policy_params)
@@ -186,22 +188,23 @@ class StreamingChangeDetector(_EpisodeHook):
                 f"(min_episodes={self.min_episodes}); nothing is fed to the detector (this warning is shown once; "
                 "the history's records say skipped=...)",
             )
-            record = self.schedule.update(None, skipped=f"{n} complete episodes < min_episodes={self.min_episodes}")
+            mean = sem = None
+            skipped = SkippedTest(f"{n} complete episodes < min_episodes={self.min_episodes}")
         else:
             returns = returns.to(torch.float64)
-            sem = float(returns.std() / math.sqrt(n))
-            record = self.schedule.update(float(returns.mean()), noise_scale=sem)
-        record["episodes"] = n
+            mean, sem, skipped = float(returns.mean()), float(returns.std() / math.sqrt(n)), None
+        records = self.driver.begin([mean], noise_scales=[sem], episodes=[n])
+        (record,) = self.driver.end(records, {0: skipped})
         return self._log(record)
 
     __call__ = step
 
-    def _log(self, record: dict) -> dict:
-        record["lr"] = self._current_lr()
-        out = {"streaming_alarm": float(record["alarm"]), "streaming_episodes": float(record["episodes"]),
+    def _log(self, record: ScheduleRecord) -> dict:
+        record.lr = self._current_lr()
+        out = {"streaming_alarm": float(record.alarm), "streaming_episodes": float(record.episodes),
                "log_pbar": False}
-        if record["value"] is not None:
-            out["streaming_value"] = float(record["value"])
+        if record.value is not None:
+            out["streaming_value"] = float(record.value)
         return out
 
     def _notify(self, i: int) -> None:
@@ -210,12 +213,7 @@ class StreamingChangeDetector(_EpisodeHook):
 
     # -- checkpointing ---------------------------------------------------------------
     def state_dict(self) -> dict:
-        state = {"schedule": self.schedule.state_dict(), "assembler": self.assembler.state_dict()}
-        if callable(getattr(self.adaptation, "state_dict", None)):
-            state["adaptation"] = self.adaptation.state_dict()
-        return state
+        return self._state_dict()
 
     def load_state_dict(self, state_dict: dict) -> None:
-        self.schedule.load_state_dict(state_dict["schedule"])
-        self.assembler.load_state_dict(state_dict["assembler"])
-        self._load_adaptation(state_dict)
+        self._load_state_dict(state_dict)

@@ -109,9 +109,9 @@ class ReturnsTestObserver:
         records, testing = [], []
         for j, sched in enumerate(self.schedules):
             rec = sched.begin_iteration(float(batch["returns"][j]))
-            if rec["role"] == "store":
+            if rec.role == "store":
                 sched.store(batch_rows(batch, j).clone())
-            elif rec["role"] == "test":
+            elif rec.role == "test":
                 testing.append(j)
             records.append(rec)
         results = {}
@@ -164,7 +164,7 @@ class StreamingObserver:
     @property
     def values(self) -> list[list[float]]:
         """Per seed, the values fed to its detectors."""
-        return [[r["value"] for r in s.history if r["value"] is not None] for s in self.schedules]
+        return [[r.value for r in s.history if r.value is not None] for s in self.schedules]
 
     def on_iteration(self, runner, batch: dict) -> None:
         returns, scales = batch["returns"].tolist(), batch_noise_scale(batch).tolist()

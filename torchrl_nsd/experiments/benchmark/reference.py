@@ -85,10 +85,10 @@ class FixedReferenceObserver:
         records, testing = [], []
         for j, sched in enumerate(self.schedules):
             rec = sched.begin_iteration(float(batch["returns"][j]))
-            if rec["role"] == "store":  # a batch that becomes the reference
+            if rec.role == "store":  # a batch that becomes the reference
                 sched.store(runner._payload(batch, batch["params"], j))
                 self.reference_iterations[j].append(runner.iteration)
-            elif rec["role"] == "test":
+            elif rec.role == "test":
                 testing.append(j)
             records.append(rec)
         results = {}

@@ -199,8 +199,8 @@ def _observers(task: BenchmarkTask) -> list:
     return env + arm + [ReturnsTestObserver()] + streaming + fixed
 
 
-def _tests(history: list[dict]) -> list[list]:
-    return [[r["iteration"], bool(r["reject"])] for r in history if r["role"] == "test" and not r.get("degenerate")]
+def _tests(history: list) -> list[list]:
+    return [[r.iteration, bool(r.reject)] for r in history if r.role == "test" and not r.degenerate]
 
 
 def execute_task(task: BenchmarkTask) -> dict:
