@@ -16,22 +16,66 @@ def _bool(s: str) -> bool:
     raise argparse.ArgumentTypeError(f"expected a boolean, got {s!r}")
 
 
+# the detect command's flags are NSDConfig's fields (``--num-envs`` for ``num_envs``); these
+# fields keep their older, shorter spellings as aliases, and these are not flags
+_DETECT_ALIASES = {"drift_onset": ["--onset"], "drift_slope": ["--slope"], "drift_duration": ["--duration"]}
+_DETECT_SKIP = {"progress_bar", "checkpoint_path", "checkpoint_every"}
+
+
+def _field_help(cls) -> dict[str, str]:
+    """The ``Attributes:`` entries of a dataclass's docstring, by field name."""
+    import re
+
+    out, name = {}, None
+    for line in (cls.__doc__ or "").split("Attributes:", 1)[-1].splitlines():
+        m = re.match(r"^ {8}(\w+): (.*)$", line)
+        if m:
+            name, out[m.group(1)] = m.group(1), m.group(2)
+        elif name and line.startswith(" " * 12):
+            out[name] += " " + line.strip()
+        elif line.strip():
+            name = None
+    return out
+
+
+def _activation(text: str):
+    return text if text == "auto" else int(text)
+
+
+def _add_config_flags(p, cls, *, aliases: dict, skip: set) -> None:
+    """One flag per field of the dataclass ``cls`` (argparse from ``dataclasses.fields``); an
+    unset flag keeps the field's default (the config's own, not a copy of it)."""
+    import dataclasses
+    import typing
+
+    hints, helps = typing.get_type_hints(cls), _field_help(cls)
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        hint = hints[f.name]
+        args = set(typing.get_args(hint)) - {type(None)}
+        kw: dict = {"type": _bool if hint is bool else float if float in args or hint is float else int}
+        if typing.get_origin(hint) is tuple:  # betas, hidden sizes
+            kw = {"type": typing.get_args(hint)[0], "nargs": "+"}
+        elif str in args and int in args:  # activation: an iteration or "auto"
+            kw = {"type": _activation}
+        elif hint is str:
+            kw = {"type": str}
+        if f.name == "env":
+            from .envs.tasks import TASKS
+
+            kw["choices"] = sorted(TASKS)
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        text = helps.get(f.name, "").replace("%", "%%")
+        p.add_argument(f"--{f.name.replace('_', '-')}", *aliases.get(f.name, []), dest=f.name,
+                       default=argparse.SUPPRESS, help=f"{text} (default: {default})", **kw)
+
+
 def _add_detect(sub):
-    from .envs.tasks import TASKS
+    from .engines.trainer import NSDConfig
 
     p = sub.add_parser("detect", help="one PG-NSD-RL run on a drifting task (the README's demo)")
-    p.add_argument("--env", choices=sorted(TASKS), default="pendulum")
-    p.add_argument("--iterations", type=int, default=500, help="learning iterations I (paper: 500)")
-    p.add_argument("--onset", type=int, default=300, help="drift onset i* (paper: 300)")
-    p.add_argument("--slope", type=float, default=0.2, help="drift speed e (paper: 0.2)")
-    p.add_argument("--duration", type=float, default=20, help="transient duration c (paper: 20)")
-    p.add_argument("--activation", type=int, default=None, help="iteration the detector is armed (default i* - 50)")
-    p.add_argument("--drift", type=_bool, default=True, help="inject the drift (true/false)")
-    p.add_argument("--detector", type=_bool, default=True, help="run NSD-RL (false: vanilla G(PO)MDP)")
-    p.add_argument("--num-envs", type=int, default=100, help="trajectories per batch N")
-    p.add_argument("--horizon", type=int, default=None, help="task horizon (default 200 / 500)")
-    p.add_argument("--num-resamples", type=int, default=1000, help="bootstrap resamples B")
-    p.add_argument("--seed", type=int, default=0)
+    _add_config_flags(p, NSDConfig, aliases=_DETECT_ALIASES, skip=_DETECT_SKIP)
     p.add_argument("--out", default="runs/detect", help="folder for log.csv, result.json, returns.png")
     p.add_argument("--no-progress", action="store_true")
 
@@ -170,12 +214,9 @@ def _detect(args) -> int:
     from .experiments.single_run import run
     from .engines.trainer import NSDConfig
 
-    cfg = NSDConfig(
-        env=args.env, iterations=args.iterations, drift_onset=args.onset, drift_slope=args.slope,
-        drift_duration=args.duration, activation=args.activation, drift=args.drift, detector=args.detector,
-        num_envs=args.num_envs, horizon=args.horizon, num_resamples=args.num_resamples, seed=args.seed,
-        progress_bar=not args.no_progress,
-    )
+    given = {k: v for k, v in vars(args).items() if k not in ("command", "out", "no_progress")}
+    cfg = NSDConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in given.items()},
+                    progress_bar=not args.no_progress)
     res = run(cfg, args.out)
     print(f"\n{cfg.env}: e={cfg.drift_slope}, c={cfg.drift_duration}, i*={cfg.drift_onset}, "
           f"detector armed at {cfg.activation}, {cfg.iterations} iterations, {res.seconds:.0f} s")

@@ -70,7 +70,9 @@ from ..envs.tasks import TASKS
 from ..estimators import PerDecisionISEstimator
 from ..objectives.gpomdp import gpomdp_surrogate
 from .result import RunResult
-from .trainer import NSDConfig, baseline_lr_scheduler, drift_schedule, make_env, make_policy, schedule_kwargs
+from .trainer import (
+    NSDConfig, baseline_lr_scheduler, detection_fields, drift_schedule, make_env, make_policy, schedule_kwargs,
+)
 
 __all__ = ["SeedBatchedRunner"]
 
@@ -147,10 +149,7 @@ def _stacked_forward(module: nn.Module, params: dict, x: torch.Tensor, prefix: s
 FORK_DRIFT_FIELDS = frozenset({"iterations", "drift", "drift_onset", "drift_slope", "drift_duration"})
 """What :meth:`SeedBatchedRunner.fork` may change at any iteration (the drift only where it has not acted)."""
 
-FORK_DETECTION_FIELDS = frozenset({
-    "detector", "activation", "window", "alpha", "threshold", "num_resamples", "rearm_after", "regime_lr",
-    "baseline_regime_lr", "reference", "reference_lag",
-})
+FORK_DETECTION_FIELDS = detection_fields()
 """What :meth:`SeedBatchedRunner.fork` may change before the activation ī: nothing of it has acted yet."""
 
 

@@ -6,8 +6,9 @@ regime learning rate 1e-5, K = 3, α = 0.05, k = 10, drift ν of Eq. 29 on θ̇.
 """
 from __future__ import annotations
 
+import dataclasses
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule
@@ -38,10 +39,15 @@ from ..hooks.progress import IterationProgressBar
 from ..hooks.rng import RNGStateHook
 
 __all__ = [
-    "NSDConfig", "attach_nsd", "baseline_lr_scheduler", "drift_schedule", "make_detector", "make_env", "make_nsd_trainer",
-    "make_policy",
-    "schedule_kwargs",
+    "NSDConfig", "attach_nsd", "baseline_lr_scheduler", "detection_fields", "detector_kwargs", "drift_schedule",
+    "make_detector", "make_env", "make_nsd_trainer", "make_policy", "schedule_kwargs",
 ]
+
+# Which consumer takes a setting, declared once on the field (``metadata={"detection": ...}``):
+# "schedule": an argument of NSDSchedule (schedule_kwargs); "detector": one of the hook's own
+# (NonStationarityDetector: the test and the adaptation, detector_kwargs); "switch": whether and how
+# detection runs at all. detection_fields() is every one of them.
+_SCHEDULE, _DETECTOR, _SWITCH = ({"detection": g} for g in ("schedule", "detector", "switch"))
 
 
 
@@ -101,18 +107,18 @@ class NSDConfig:
     drift_slope: float = 0.2
     drift_duration: float = 20
     drift_onset: int = 300
-    detector: bool = True
-    activation: int | str | None = None
-    window: int = 10
-    alpha: float = 0.05
-    threshold: int = 3
-    num_resamples: int = 1000
-    rearm_after: int = 50
-    reference: str = "previous"
-    reference_lag: int = 1
+    detector: bool = field(default=True, metadata=_SWITCH)
+    activation: int | str | None = field(default=None, metadata=_SCHEDULE)
+    window: int = field(default=10, metadata=_SCHEDULE)
+    alpha: float = field(default=0.05, metadata=_DETECTOR)
+    threshold: int = field(default=3, metadata=_SCHEDULE)
+    num_resamples: int = field(default=1000, metadata=_DETECTOR)
+    rearm_after: int = field(default=50, metadata=_SCHEDULE)
+    reference: str = field(default="previous", metadata=_SCHEDULE)
+    reference_lag: int = field(default=1, metadata=_SCHEDULE)
     lr: float = 0.005
-    regime_lr: float = 1e-5
-    baseline_regime_lr: bool = False
+    regime_lr: float = field(default=1e-5, metadata=_DETECTOR)
+    baseline_regime_lr: bool = field(default=False, metadata=_SWITCH)
     betas: tuple[float, float] = (0.9, 0.999)
     gamma: float = 0.99
     hidden: tuple[int, ...] = (32, 32)
@@ -219,13 +225,37 @@ def make_policy(env: EnvBase, hidden=(32, 32), init_scale: float = 1.0) -> Proba
     )
 
 
+def _declared(cfg: NSDConfig, *groups: str) -> dict:
+    return {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.metadata.get("detection") in groups}
+
+
+def detection_fields() -> frozenset[str]:
+    """The :class:`NSDConfig` fields of the detection (declared by their ``metadata``).
+
+    Examples:
+        >>> sorted(detection_fields())[:4]
+        ['activation', 'alpha', 'baseline_regime_lr', 'detector']
+    """
+    return frozenset(f.name for f in dataclasses.fields(NSDConfig) if "detection" in f.metadata)
+
+
 def schedule_kwargs(cfg: NSDConfig) -> dict:
     """The :class:`~torchrl_nsd.detection.NSDSchedule` arguments of ``cfg`` (k, K, ī, re-arming).
 
-    Both engines build Algorithm 1's schedule from this one mapping.
+    Both engines build Algorithm 1's schedule from this one mapping: the fields declared
+    ``"schedule"``.
+
+    Examples:
+        >>> sorted(schedule_kwargs(NSDConfig()))
+        ['activation', 'rearm_after', 'reference', 'reference_lag', 'threshold', 'window']
     """
-    return dict(window=cfg.window, threshold=cfg.threshold, activation=cfg.activation, rearm_after=cfg.rearm_after,
-                reference=cfg.reference, reference_lag=cfg.reference_lag)
+    return _declared(cfg, "schedule")
+
+
+def detector_kwargs(cfg: NSDConfig) -> dict:
+    """The :class:`NonStationarityDetector` arguments of ``cfg``: the schedule's, the test's and
+    the adaptation's (the fields declared ``"schedule"`` and ``"detector"``), and the seed."""
+    return {**_declared(cfg, "schedule", "detector"), "seed": cfg.seed}
 
 
 def make_detector(policy, cfg: NSDConfig, optimizer: torch.optim.Optimizer | None = None) -> NonStationarityDetector:
@@ -235,10 +265,7 @@ def make_detector(policy, cfg: NSDConfig, optimizer: torch.optim.Optimizer | Non
     alarm the policy's learning rate returns to its value at registration (``cfg.lr`` in
     :func:`make_nsd_trainer`).
     """
-    return NonStationarityDetector(
-        policy, alpha=cfg.alpha, num_resamples=cfg.num_resamples, regime_lr=cfg.regime_lr,
-        seed=cfg.seed, optimizer=optimizer, **schedule_kwargs(cfg),
-    )
+    return NonStationarityDetector(policy, optimizer=optimizer, **detector_kwargs(cfg))
 
 
 def baseline_lr_scheduler(optimizer: torch.optim.Optimizer, cfg: NSDConfig) -> torch.optim.lr_scheduler.LambdaLR:
@@ -254,7 +281,7 @@ def baseline_lr_scheduler(optimizer: torch.optim.Optimizer, cfg: NSDConfig) -> t
 
 def attach_nsd(
     trainer: Trainer, policy, env: EnvBase | None = None, cfg: NSDConfig | None = None, *, detector: bool | None = None,
-    **detector_kwargs,
+    **overrides,
 ) -> dict:
     """Append the NSD-RL hooks to an existing ``trainer`` (the path a TorchRL user takes).
 
@@ -266,7 +293,7 @@ def attach_nsd(
         cfg: take the detector's settings (and ``detector``, ``baseline_regime_lr``) from
             an :class:`NSDConfig`; default: :class:`NonStationarityDetector`'s defaults.
         detector: run NSD-RL (default: ``cfg.detector``, or True without ``cfg``).
-        **detector_kwargs: arguments of :class:`NonStationarityDetector` (override ``cfg``).
+        **overrides: arguments of :class:`NonStationarityDetector` (override ``cfg``).
 
     On an alarm the policy's learning rate goes back to the value it had when the hooks
     were attached (the user's own). Registers, in this order: the detector
@@ -283,12 +310,7 @@ def attach_nsd(
     hooks = {}
     run_detector = (cfg.detector if cfg is not None else True) if detector is None else bool(detector)
     if run_detector:
-        if cfg is not None:
-            kw = dict(alpha=cfg.alpha, num_resamples=cfg.num_resamples, regime_lr=cfg.regime_lr, seed=cfg.seed,
-                      **schedule_kwargs(cfg))
-            kw.update(detector_kwargs)
-        else:
-            kw = detector_kwargs
+        kw = {**(detector_kwargs(cfg) if cfg is not None else {}), **overrides}
         det = NonStationarityDetector(policy, **kw)
         det.register(trainer)
         hooks["detector"] = det

@@ -128,6 +128,9 @@ class NonStationarityDetector(_EpisodeHook):
             :class:`~torchrl_nsd.detection.NSDSchedule`.
         reference_lag: the first fixed reference is the batch of ī − ``reference_lag`` (only
             with ``reference="fixed"``).
+        schedule: a ready-made :class:`~torchrl_nsd.detection.NSDSchedule` (then its window,
+            threshold, activation, ... are used, and the arguments above that build one are
+            ignored); the hook adds the adaptation's and ``on_detection``'s callbacks to it.
 
     Examples:
         A plain loop (no ``Trainer``): collect, :meth:`step`, update.
@@ -178,6 +181,7 @@ class NonStationarityDetector(_EpisodeHook):
         test="nsd_rl",
         reference: str = "previous",
         reference_lag: int = 1,
+        schedule: NSDSchedule | None = None,
     ) -> None:
         if not hasattr(policy, "get_dist"):
             raise ValueError("policy must be a probabilistic actor exposing get_dist(), e.g. ProbabilisticActor")
@@ -201,12 +205,17 @@ class NonStationarityDetector(_EpisodeHook):
         elif not all(callable(getattr(adaptation, m, None)) for m in ("on_arm", "on_alarm")):
             raise ValueError(f"adaptation must have on_arm(i) and on_alarm(i) methods, got {adaptation!r}")
         self.change_test = resolve_change_test(test)
-        self.schedule = NSDSchedule(
-            window=window, threshold=threshold, target_arl0=target_arl0, alpha=alpha,
-            activation=activation, rearm_after=rearm_after, convergence_window=convergence_window,
-            convergence_rtol=convergence_rtol, on_arm=[adaptation.on_arm],
-            on_alarm=[adaptation.on_alarm, self._notify], reference=reference, reference_lag=reference_lag,
-        )
+        if schedule is None:
+            schedule = NSDSchedule(
+                window=window, threshold=threshold, target_arl0=target_arl0, alpha=alpha,
+                activation=activation, rearm_after=rearm_after, convergence_window=convergence_window,
+                convergence_rtol=convergence_rtol, reference=reference, reference_lag=reference_lag,
+            )
+        elif not isinstance(schedule, NSDSchedule):
+            raise ValueError(f"schedule must be an NSDSchedule, got {type(schedule).__name__}")
+        schedule.on_arm.append(adaptation.on_arm)
+        schedule.on_alarm += [adaptation.on_alarm, self._notify]
+        self.schedule = schedule
         self.driver = ScheduleDriver([self.schedule])
         self.adaptation = adaptation
         if optimizer is not None:
