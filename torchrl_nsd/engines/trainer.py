@@ -7,6 +7,7 @@ regime learning rate 1e-5, K = 3, α = 0.05, k = 10, drift ν of Eq. 29 on θ̇.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import os
 from dataclasses import dataclass, field
 
@@ -30,6 +31,7 @@ from .._validation import (
     check_seed,
 )
 from ..collectors import TensorRolloutCollector
+from ..detection.schedule import NSDSchedule
 from ..envs import TASKS, ClampedRamp, DriftClockHook, DriftTransform
 from ..envs.schedules import _check_finite_real
 from ..objectives import GPOMDPLoss
@@ -253,9 +255,22 @@ def schedule_kwargs(cfg: NSDConfig) -> dict:
 
 
 def detector_kwargs(cfg: NSDConfig) -> dict:
-    """The :class:`NonStationarityDetector` arguments of ``cfg``: the schedule's, the test's and
-    the adaptation's (the fields declared ``"schedule"`` and ``"detector"``), and the seed."""
-    return {**_declared(cfg, "schedule", "detector"), "seed": cfg.seed}
+    """The :class:`NonStationarityDetector` arguments of ``cfg`` beside its schedule: the test's and
+    the adaptation's (the fields declared ``"detector"``), and the seed of the bootstrap."""
+    return {**_declared(cfg, "detector"), "seed": cfg.seed}
+
+
+_SCHEDULE_ARGS = frozenset(inspect.signature(NSDSchedule).parameters) - {"on_arm", "on_alarm", "alpha"}
+
+
+def _detector(policy, cfg: NSDConfig, optimizer=None, **overrides) -> NonStationarityDetector:
+    """The detector of ``cfg``: its :class:`~torchrl_nsd.detection.NSDSchedule` built from
+    :func:`schedule_kwargs`, the rest from :func:`detector_kwargs`; ``overrides`` go to whichever takes them."""
+    kw = {**detector_kwargs(cfg), **{k: v for k, v in overrides.items() if k not in _SCHEDULE_ARGS}}
+    sched = {**schedule_kwargs(cfg), **{k: v for k, v in overrides.items() if k in _SCHEDULE_ARGS}}
+    if sched.get("target_arl0") is not None:  # the level of the tests whose ARL0 it targets
+        sched["alpha"] = kw.get("alpha", cfg.alpha)
+    return NonStationarityDetector(policy, schedule=NSDSchedule(**sched), optimizer=optimizer, **kw)
 
 
 def make_detector(policy, cfg: NSDConfig, optimizer: torch.optim.Optimizer | None = None) -> NonStationarityDetector:
@@ -265,7 +280,7 @@ def make_detector(policy, cfg: NSDConfig, optimizer: torch.optim.Optimizer | Non
     alarm the policy's learning rate returns to its value at registration (``cfg.lr`` in
     :func:`make_nsd_trainer`).
     """
-    return NonStationarityDetector(policy, optimizer=optimizer, **detector_kwargs(cfg))
+    return _detector(policy, cfg, optimizer)
 
 
 def baseline_lr_scheduler(optimizer: torch.optim.Optimizer, cfg: NSDConfig) -> torch.optim.lr_scheduler.LambdaLR:
@@ -310,8 +325,7 @@ def attach_nsd(
     hooks = {}
     run_detector = (cfg.detector if cfg is not None else True) if detector is None else bool(detector)
     if run_detector:
-        kw = {**(detector_kwargs(cfg) if cfg is not None else {}), **overrides}
-        det = NonStationarityDetector(policy, **kw)
+        det = NonStationarityDetector(policy, **overrides) if cfg is None else _detector(policy, cfg, **overrides)
         det.register(trainer)
         hooks["detector"] = det
     elif cfg is not None and cfg.baseline_regime_lr:
