@@ -13,16 +13,9 @@ rule, and :class:`NSDSchedule` a schedule built with it.
 
 It owns the stored payloads (whatever the engine passes to :meth:`store`: TensorDicts for the
 TorchRL hook, per-seed tensors for the seed-batched engine), so no engine keeps a buffer of its
-own. The change test itself is the engine's: the two-phase API is
-
-.. code-block:: python
-
-    record = schedule.begin_iteration(mean_return)       # arms if due; record.role
-    if record.role == "store":
-        schedule.store(payload)
-    elif record.role == "test":
-        result = my_test(payload, schedule.reference())  # a ChangeTestResult
-    record = schedule.end_iteration(record, result)      # CUSUM, alarm, adaptation
+own. The change test itself is the engine's, called between :meth:`~torchrl_nsd.detection.protocol.Schedule.begin_iteration`
+and :meth:`~torchrl_nsd.detection.protocol.Schedule.end_iteration` (the two-phase API of
+:mod:`torchrl_nsd.detection.protocol`), or by a :class:`~torchrl_nsd.detection.ScheduleDriver`.
 
 Examples:
     >>> from types import SimpleNamespace

@@ -174,27 +174,12 @@ class StreamingSchedule(Schedule):
             raise ValueError(f"expected a StreamingDetector instance, got {detector!r}")
         return cls(type(detector), detector.params, **kwargs)
 
-    @property
-    def detector(self) -> StreamingDetector | None:
-        """The detector being fed (``None`` while not armed)."""
-        return self.rule.detector
-
-    @property
-    def detector_cls(self) -> type[StreamingDetector]:
-        return self.rule.detector_cls
-
-    @property
-    def params(self) -> dict:
-        return self.rule.params
-
-    @property
-    def scale(self) -> float | None:
-        """The noise scale σ (given, or measured once armed)."""
-        return self.rule.scale
-
-    @property
-    def value_scale(self) -> float:
-        return self.rule.value_scale
+    # the rule's state, read through the schedule
+    detector = property(lambda self: self.rule.detector, doc="The detector being fed (``None`` while not armed).")
+    detector_cls = property(lambda self: self.rule.detector_cls, doc="The detector class of each arming.")
+    params = property(lambda self: self.rule.params, doc="The detector's parameters.")
+    scale = property(lambda self: self.rule.scale, doc="The noise scale σ (given, or measured once armed).")
+    value_scale = property(lambda self: self.rule.value_scale, doc="The values fed are ``value_scale * R_i / σ``.")
 
 
 STREAMING_DETECTORS: dict[str, type[StreamingDetector]] = {"page_hinkley": PageHinkleyDetector, "adwin": ADWINDetector}
