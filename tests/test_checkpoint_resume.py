@@ -48,7 +48,7 @@ def _outcome(trainer, hooks):
     return {
         "params": [p.detach().clone() for p in hooks["policy"].parameters()],
         "detections": list(det.detections),
-        "history": [dict(r) for r in det.history],
+        "history": [r.to_dict() for r in det.history],
         "rows": [dict(r) for r in hooks["recorder"].rows],
         "adam": [(s["step"].clone(), s["exp_avg"].clone(), s["exp_avg_sq"].clone()) for s in opt_state.values()],
         "lr": trainer.optimizer.param_groups[0]["lr"],
@@ -109,7 +109,7 @@ class TestCheckpointResume:
     def test_resume_is_the_uninterrupted_run(self, tmp_path, fast, stop_after):
         ref = _uninterrupted(fast)
         assert ref["detections"] == [7]  # the scenario detects, after the stop at 6 and before 9
-        assert ref["history"][11].role == "store"  # re-armed after rearm_after = 4
+        assert ref["history"][11]["role"] == "store"  # re-armed after rearm_after = 4
         _assert_same(_interrupted(tmp_path, fast, stop_after), ref)
 
     def test_rng_state_is_what_makes_it_exact(self, tmp_path, monkeypatch):
