@@ -19,7 +19,8 @@ from .policy_support import (
 )
 from .bootstrap import BootstrapTestResult, bootstrap_mean_test, welch_statistic
 from .cusum import WindowedCUSUM, arl0, expected_delay, threshold_for_arl0
-from .protocol import DecisionRule, Schedule, ScheduleDriver, ScheduleRecord, SkippedTest
+from .protocol import DecisionRule, Schedule, ScheduleDriver
+from .record import ScheduleRecord, SkippedTest
 from .schedule import MIN_EFFECTIVE_SAMPLE_SIZE, NSDSchedule, WindowedCUSUMRule
 from .returns_test import episode_returns, returns_change_test
 from .streaming import ADWINDetector, CalibrationResult, PageHinkleyDetector, StreamingDetector
