@@ -281,21 +281,23 @@ class NonStationarityDetector(_EpisodeHook):
         # no complete episode: no mean return (the auto activation rule skips it)
         mean = self._mean_return(d_i, est.reward_key, est.done_key, est.mask_key)
 
+        notes: list[tuple[str, str]] = []  # warnings, shown once the driver returns (pointing at the caller)
+
         def payload(j: int):  # line 6
-            self._warn_few(n)
+            notes.extend(self._few(n))
             return self._snapshot(d_i), self._params().clone()
 
         def test(indices, references, records):  # lines 9–10
-            self._warn_few(n)
+            notes.extend(self._few(n))
             (ref_batch, ref_params), record = references[0], records[0]
             record.episodes_old = n_old = int(ref_batch.batch_size[0])
             record.insufficient = min(n, n_old) < self.min_episodes
             if record.insufficient:
-                self._warn_once(
+                notes.append((
                     "insufficient", f"NSD-RL iteration {self.iteration}: the compared batches hold {n} and {n_old} "
                     f"complete episodes (min_episodes={self.min_episodes}); the test is skipped and left out of "
                     "the CUSUM (this warning is shown once; the history's records say insufficient=True)",
-                )
+                ))
                 return [SkippedTest("too few complete episodes")]
             return [self.change_test(
                 self.policy, d_i, self._params(), ref_batch, ref_params, estimator=est,
@@ -304,15 +306,19 @@ class NonStationarityDetector(_EpisodeHook):
             )]
 
         (record,) = self.driver.step([mean], payload=payload, test=test, episodes=[n])
+        for what, message in notes:
+            self._warn_once(what, message)
         return self._log(record)
 
-    def _warn_few(self, n: int) -> None:
-        if n < FEW_EPISODES:
-            self._warn_once(
-                "few", f"NSD-RL iteration {self.iteration}: the batch holds {n} complete episodes (fewer "
-                f"than {FEW_EPISODES}): a change test's effective sample size is at most that, so it has "
-                "little power; collect more episodes per batch (more envs, longer batches)",
-            )
+    def _few(self, n: int) -> list[tuple[str, str]]:
+        """The warning of a stored or tested batch with fewer than :data:`FEW_EPISODES` episodes."""
+        if n >= FEW_EPISODES:
+            return []
+        return [(
+            "few", f"NSD-RL iteration {self.iteration}: the batch holds {n} complete episodes (fewer "
+            f"than {FEW_EPISODES}): a change test's effective sample size is at most that, so it has "
+            "little power; collect more episodes per batch (more envs, longer batches)",
+        )]
 
     __call__ = step
 
