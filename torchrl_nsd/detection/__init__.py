@@ -19,9 +19,11 @@ from .policy_support import (
 )
 from .bootstrap import BootstrapTestResult, bootstrap_mean_test, welch_statistic
 from .cusum import WindowedCUSUM, arl0, expected_delay, threshold_for_arl0
-from .schedule import MIN_EFFECTIVE_SAMPLE_SIZE, NSDSchedule
+from .protocol import DecisionRule, Schedule, ScheduleDriver
+from .record import ScheduleRecord, SkippedTest
+from .schedule import MIN_EFFECTIVE_SAMPLE_SIZE, NSDSchedule, WindowedCUSUMRule
 from .streaming import ADWINDetector, CalibrationResult, PageHinkleyDetector, StreamingDetector
-from .streaming_schedule import StreamingSchedule
+from .streaming_schedule import StreamingRule, StreamingSchedule
 from .renyi import log_d2_categorical, log_d2_gaussian
 from .target_policy import optimal_target_categorical, optimal_target_gaussian
 
@@ -31,14 +33,21 @@ __all__ = [
     "CHANGE_TESTS",
     "CalibrationResult",
     "ChangeTestResult",
+    "DecisionRule",
     "MIN_EFFECTIVE_SAMPLE_SIZE",
     "NSDSchedule",
     "PageHinkleyDetector",
+    "Schedule",
+    "ScheduleDriver",
+    "ScheduleRecord",
+    "SkippedTest",
     "SquashingBijection",
     "StreamingDetector",
+    "StreamingRule",
     "StreamingSchedule",
     "SupportedPolicy",
     "WindowedCUSUM",
+    "WindowedCUSUMRule",
     "arl0",
     "bootstrap_mean_test",
     "change_test",

@@ -50,6 +50,7 @@ from .._validation import check_key, check_positive_int, check_probability, chec
 from ..adaptation import OptimizerReset
 from ..detection.change_tests import resolve_change_test
 from ..detection.policy_support import check_supported_policy
+from ..detection.protocol import ScheduleDriver, ScheduleRecord, SkippedTest
 from ..detection.schedule import NSDSchedule
 from ..estimators import PerDecisionISEstimator
 from ._episodes import LAYOUTS, _EpisodeHook
@@ -127,6 +128,9 @@ class NonStationarityDetector(_EpisodeHook):
             :class:`~torchrl_nsd.detection.NSDSchedule`.
         reference_lag: the first fixed reference is the batch of ī − ``reference_lag`` (only
             with ``reference="fixed"``).
+        schedule: a ready-made :class:`~torchrl_nsd.detection.NSDSchedule` (then its window,
+            threshold, activation, ... are used, and the arguments above that build one are
+            ignored); the hook adds the adaptation's and ``on_detection``'s callbacks to it.
 
     Examples:
         A plain loop (no ``Trainer``): collect, :meth:`step`, update.
@@ -144,7 +148,7 @@ class NonStationarityDetector(_EpisodeHook):
         ...                       reset_at_each_iter=True, auto_register_policy_transforms=False)
         >>> for batch in collector:
         ...     log = detector.step(batch)
-        >>> [r["role"] for r in detector.history]
+        >>> [r.role for r in detector.history]
         ['idle', 'store', 'store', 'test', 'test', 'store']
         >>> detector.optimizer is opt, opt.param_groups[0]["lr"]
         (True, 1e-05)
@@ -177,6 +181,7 @@ class NonStationarityDetector(_EpisodeHook):
         test="nsd_rl",
         reference: str = "previous",
         reference_lag: int = 1,
+        schedule: NSDSchedule | None = None,
     ) -> None:
         if not hasattr(policy, "get_dist"):
             raise ValueError("policy must be a probabilistic actor exposing get_dist(), e.g. ProbabilisticActor")
@@ -200,12 +205,18 @@ class NonStationarityDetector(_EpisodeHook):
         elif not all(callable(getattr(adaptation, m, None)) for m in ("on_arm", "on_alarm")):
             raise ValueError(f"adaptation must have on_arm(i) and on_alarm(i) methods, got {adaptation!r}")
         self.change_test = resolve_change_test(test)
-        self.schedule = NSDSchedule(
-            window=window, threshold=threshold, target_arl0=target_arl0, alpha=alpha,
-            activation=activation, rearm_after=rearm_after, convergence_window=convergence_window,
-            convergence_rtol=convergence_rtol, on_arm=[adaptation.on_arm],
-            on_alarm=[adaptation.on_alarm, self._notify], reference=reference, reference_lag=reference_lag,
-        )
+        if schedule is None:
+            schedule = NSDSchedule(
+                window=window, threshold=threshold, target_arl0=target_arl0, alpha=alpha,
+                activation=activation, rearm_after=rearm_after, convergence_window=convergence_window,
+                convergence_rtol=convergence_rtol, reference=reference, reference_lag=reference_lag,
+            )
+        elif not isinstance(schedule, NSDSchedule):
+            raise ValueError(f"schedule must be an NSDSchedule, got {type(schedule).__name__}")
+        schedule.on_arm.append(adaptation.on_arm)
+        schedule.on_alarm += [adaptation.on_alarm, self._notify]
+        self.schedule = schedule
+        self.driver = ScheduleDriver([self.schedule])
         self.adaptation = adaptation
         if optimizer is not None:
             adaptation.bind(optimizer, list(policy.parameters()))
@@ -269,49 +280,54 @@ class NonStationarityDetector(_EpisodeHook):
         n = int(d_i.batch_size[0])
         # no complete episode: no mean return (the auto activation rule skips it)
         mean = self._mean_return(d_i, est.reward_key, est.done_key, est.mask_key)
-        record = self.schedule.begin_iteration(mean)
-        record["episodes"] = n
-        result = None
-        if record["role"] in ("store", "test") and n < FEW_EPISODES:
-            self._warn_once(
-                "few", f"NSD-RL iteration {self.iteration}: the batch holds {n} complete episodes (fewer "
-                f"than {FEW_EPISODES}): a change test's effective sample size is at most that, so it has "
-                "little power; collect more episodes per batch (more envs, longer batches)",
-            )
-        if record["role"] == "store":  # line 6
-            self.schedule.store((self._snapshot(d_i), self._params().clone()))
-        elif record["role"] == "test":  # lines 9–10
-            ref_batch, ref_params = self.schedule.reference()
-            n_old = int(ref_batch.batch_size[0])
-            record["episodes_old"] = n_old
-            if min(n, n_old) < self.min_episodes:
-                return self._skip(record, n, n_old)
-            result = self.change_test(
+
+        notes: list[tuple[str, str]] = []  # warnings, shown once the driver returns (pointing at the caller)
+
+        def payload(j: int):  # line 6
+            notes.extend(self._few(n))
+            return self._snapshot(d_i), self._params().clone()
+
+        def test(indices, references, records):  # lines 9–10
+            notes.extend(self._few(n))
+            (ref_batch, ref_params), record = references[0], records[0]
+            record.episodes_old = n_old = int(ref_batch.batch_size[0])
+            record.insufficient = min(n, n_old) < self.min_episodes
+            if record.insufficient:
+                notes.append((
+                    "insufficient", f"NSD-RL iteration {self.iteration}: the compared batches hold {n} and {n_old} "
+                    f"complete episodes (min_episodes={self.min_episodes}); the test is skipped and left out of "
+                    "the CUSUM (this warning is shown once; the history's records say insufficient=True)",
+                ))
+                return [SkippedTest("too few complete episodes")]
+            return [self.change_test(
                 self.policy, d_i, self._params(), ref_batch, ref_params, estimator=est,
                 alpha=self.alpha, num_resamples=self.num_resamples, generator=self.generator,
                 action_key=self.action_key,
-            )
-            record["insufficient"] = False
-        return self._log(self.schedule.end_iteration(record, result))
+            )]
 
-    def _skip(self, record: dict, n: int, n_old: int) -> dict:
-        """A test without enough complete episodes: recorded, left out of the CUSUM."""
-        self._warn_once(
-            "insufficient", f"NSD-RL iteration {self.iteration}: the compared batches hold {n} and {n_old} "
-            f"complete episodes (min_episodes={self.min_episodes}); the test is skipped and left out of the "
-            "CUSUM (this warning is shown once; the history's records say insufficient=True)",
-        )
-        record["insufficient"] = True
-        return self._log(self.schedule.end_iteration(record, skipped="too few complete episodes"))
+        (record,) = self.driver.step([mean], payload=payload, test=test, episodes=[n])
+        for what, message in notes:
+            self._warn_once(what, message)
+        return self._log(record)
+
+    def _few(self, n: int) -> list[tuple[str, str]]:
+        """The warning of a stored or tested batch with fewer than :data:`FEW_EPISODES` episodes."""
+        if n >= FEW_EPISODES:
+            return []
+        return [(
+            "few", f"NSD-RL iteration {self.iteration}: the batch holds {n} complete episodes (fewer "
+            f"than {FEW_EPISODES}): a change test's effective sample size is at most that, so it has "
+            "little power; collect more episodes per batch (more envs, longer batches)",
+        )]
 
     __call__ = step
 
-    def _log(self, record: dict) -> dict:
-        record["lr"] = self._current_lr()
-        out = {"nsd_m": float(record["m"]), "nsd_alarm": float(record["alarm"]), "log_pbar": False}
+    def _log(self, record: ScheduleRecord) -> dict:
+        record.lr = self._current_lr()
+        out = {"nsd_m": float(record.m), "nsd_alarm": float(record.alarm), "log_pbar": False}
         for key in ("pvalue", "statistic", "ess", "episodes"):
-            if key in record:
-                out[f"nsd_{key}"] = float(record[key])
+            if getattr(record, key) is not None:
+                out[f"nsd_{key}"] = float(getattr(record, key))
         return out
 
     def _notify(self, i: int) -> None:
@@ -320,21 +336,15 @@ class NonStationarityDetector(_EpisodeHook):
 
     # -- checkpointing ---------------------------------------------------------------
     def state_dict(self) -> dict:
-        state = self.schedule.state_dict(
+        state = self._state_dict(
             lambda bp: {"batch": bp[0], "params": bp[1], "batch_size": list(bp[0].batch_size)}
         )
         state["generator"] = self.generator.get_state()
-        state["assembler"] = self.assembler.state_dict()  # pending fragments travel with the checkpoint
-        if callable(getattr(self.adaptation, "state_dict", None)):
-            state["adaptation"] = self.adaptation.state_dict()
         return state
 
     def load_state_dict(self, state_dict: dict) -> None:
-        self.schedule.load_state_dict(
+        self._load_state_dict(
             state_dict,
             lambda v: (_as_tensordict(v["batch"], v.get("batch_size")), _as_tensordict(v["params"], [])),
         )
         self.generator.set_state(state_dict["generator"])
-        if "assembler" in state_dict:  # absent from checkpoints written before episodes were assembled
-            self.assembler.load_state_dict(state_dict["assembler"])
-        self._load_adaptation(state_dict)
