@@ -10,7 +10,9 @@ categorical: :func:`check_supported_policy`).
 from __future__ import annotations
 
 from .._trajectories import episode_returns
-from .change_tests import CHANGE_TESTS, ChangeTestResult, change_test, resolve_change_test, returns_change_test
+from .change_tests import (
+    CHANGE_TESTS, ChangeTestResult, change_test, resolve_change_test, returns_change_test, sentinel_change_test,
+)
 from .policy_support import (
     SquashingBijection,
     SupportedPolicy,
@@ -61,6 +63,7 @@ __all__ = [
     "policy_distribution_params",
     "resolve_change_test",
     "returns_change_test",
+    "sentinel_change_test",
     "threshold_for_arl0",
     "welch_statistic",
 ]

@@ -119,7 +119,9 @@ class NonStationarityDetector(_EpisodeHook):
         test: the change test of lines 9–10: ``"nsd_rl"`` (default,
             :func:`~torchrl_nsd.detection.change_test`, importance sampling through π_μ),
             ``"returns"`` (the plain bootstrap test of the returns,
-            :func:`~torchrl_nsd.detection.returns_change_test`) or a callable with
+            :func:`~torchrl_nsd.detection.returns_change_test`), ``"sentinel"`` (that test on the
+            rows a :class:`~torchrl_nsd.collectors.SentinelPolicy` ran with its frozen copy,
+            :func:`~torchrl_nsd.detection.sentinel_change_test`) or a callable with
             :func:`~torchrl_nsd.detection.change_test`'s signature
             (:mod:`torchrl_nsd.detection.change_tests`). It draws from the detector's generator.
         reference: ``"previous"`` (default: ``D_i`` against ``D_{i−k}``) or ``"fixed"``: each
@@ -260,6 +262,7 @@ class NonStationarityDetector(_EpisodeHook):
             self.estimator.reward_key,
             self.estimator.done_key,
             self.estimator.mask_key,
+            *getattr(self.change_test, "batch_keys", ()),  # e.g. the sentinel flags of test="sentinel"
         ]
 
     def _snapshot(self, batch: TensorDictBase) -> TensorDictBase:

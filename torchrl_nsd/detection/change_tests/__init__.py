@@ -4,7 +4,9 @@
   importance-sampling estimates (Eq. 5-7) of the return of one Rényi-optimal target policy π_μ
   (Eq. 14-24) from both batches, compared by the bootstrap test;
 * :func:`returns_change_test` (:mod:`.returns`): the baseline, the same two-sample test on the
-  batches' plain returns, with no importance sampling.
+  batches' plain returns, with no importance sampling;
+* :func:`sentinel_change_test` (:mod:`.sentinel`): that test on the *sentinel* episodes only,
+  the rows a policy frozen at arming acted in (exact size while the learner learns).
 
 A detector runs, at its test iterations, a callable with the signature of :func:`change_test`::
 
@@ -13,10 +15,11 @@ A detector runs, at its test iterations, a callable with the signature of :func:
 
 :func:`resolve_change_test` gives it by name (a key of :data:`CHANGE_TESTS`): ``"nsd_rl"`` is
 :func:`change_test`; ``"returns"`` is :func:`returns_change_test` behind that signature (the
-policies and their parameters are ignored, the keys are the estimator's).
+policies and their parameters are ignored, the keys are the estimator's); ``"sentinel"`` is
+:func:`sentinel_test` (the same on the rows flagged under :data:`SENTINEL_KEY`).
 
 >>> resolve_change_test("nsd_rl") is change_test, sorted(CHANGE_TESTS)
-(True, ['nsd_rl', 'returns'])
+(True, ['nsd_rl', 'returns', 'sentinel'])
 """
 from __future__ import annotations
 
@@ -24,15 +27,21 @@ from collections.abc import Callable
 
 from .nsd_rl import BatchedChangeTestResult, ChangeTestResult, change_test, change_test_from_distributions
 from .returns import returns_change_test
+from .sentinel import SENTINEL_KEY, sentinel_change_test, sentinel_returns, sentinel_rows, sentinel_test
 
 __all__ = [
-    "CHANGE_TESTS",
     "BatchedChangeTestResult",
+    "CHANGE_TESTS",
     "ChangeTestResult",
+    "SENTINEL_KEY",
     "change_test",
     "change_test_from_distributions",
     "resolve_change_test",
     "returns_change_test",
+    "sentinel_change_test",
+    "sentinel_returns",
+    "sentinel_rows",
+    "sentinel_test",
 ]
 
 
@@ -51,7 +60,9 @@ def _returns_as_change_test(
     )
 
 
-CHANGE_TESTS: dict[str, Callable] = {"nsd_rl": change_test, "returns": _returns_as_change_test}
+CHANGE_TESTS: dict[str, Callable] = {
+    "nsd_rl": change_test, "returns": _returns_as_change_test, "sentinel": sentinel_test,
+}
 """The named change tests."""
 
 

@@ -1,0 +1,106 @@
+"""Sentinel episodes: a share ε of the envs acts with a copy of the policy frozen at arming.
+
+:class:`SentinelPolicy` wraps the learner's actor for a collector over a batched env. It routes
+by env index: the envs of ``sentinel_envs`` act with a frozen copy of the actor, the others with
+the live actor; every output entry (action, distribution parameters, the behaviour log-probability)
+is the one of the policy that actually acted, and ``"sentinel"`` says which (per env, copied into
+every step). :meth:`SentinelPolicy.refresh` copies the live weights into the frozen copy; register
+it as the detector's ``on_arm`` callback so the copy is the policy at each (re-)arming.
+
+The sentinel rows are what :func:`~torchrl_nsd.detection.sentinel_change_test` (``test="sentinel"``)
+compares; under H0 their returns are i.i.d. whatever the learner does. They are **not** on-policy
+data for the learner: leave them out of its loss, e.g. ``batch[~sentinel_rows(batch)]`` on an
+``[N, T]`` batch (:func:`~torchrl_nsd.detection.change_tests.sentinel_rows`), or
+``flat[~flat["sentinel"]]`` on a flattened one. That costs the learner ε of its data.
+
+Examples:
+    >>> import torch
+    >>> from torchrl.collectors import Collector
+    >>> from torchrl_nsd import VectorPendulumEnv, make_policy
+    >>> from torchrl_nsd.detection.change_tests import sentinel_rows
+    >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
+    <torch._C.Generator object at ...>
+    >>> env = VectorPendulumEnv(num_envs=10, max_steps=5, seed=0)
+    >>> actor = make_policy(env)
+    >>> policy = SentinelPolicy.with_share(actor, num_envs=10, share=0.2)  # the last 2 envs
+    >>> with torch.no_grad():
+    ...     _ = actor.module[0].module[0][0].bias.add_(1.0)  # the learner moves; the sentinels do not
+    >>> collector = Collector(env, policy, frames_per_batch=50, total_frames=50, reset_at_each_iter=True,
+    ...                       auto_register_policy_transforms=False)
+    >>> batch = next(iter(collector))
+    >>> sentinel_rows(batch).tolist()
+    [False, False, False, False, False, False, False, False, True, True]
+    >>> frozen_loc = policy.frozen(batch.select("observation").clone())["loc"]  # as if all were sentinels
+    >>> torch.allclose(batch[8:]["loc"], frozen_loc[8:]), torch.allclose(batch[:8]["loc"], frozen_loc[:8])
+    (True, False)
+"""
+from __future__ import annotations
+
+import copy
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+__all__ = ["SentinelPolicy"]
+
+
+class SentinelPolicy(TensorDictModuleBase):
+    """The live actor on the learner's envs, a frozen copy of it on the sentinel envs.
+
+    Args:
+        policy: the learner's actor (e.g. a ``ProbabilisticActor`` with ``return_log_prob=True``).
+        sentinel_envs: a boolean mask of the env batch's shape (``True``: a sentinel env).
+        sentinel_key: where the per-env flag is written.
+
+    The frozen copy starts as the actor at construction; :meth:`refresh` (``f(iteration)``,
+    an ``on_arm`` callback) copies the live weights into it. Both policies are evaluated on
+    every env (twice the policy's cost) and their outputs merged by the mask.
+    """
+
+    def __init__(self, policy, sentinel_envs: torch.Tensor, *, sentinel_key="sentinel") -> None:
+        super().__init__()
+        mask = torch.as_tensor(sentinel_envs)
+        if mask.dtype != torch.bool or mask.ndim == 0 or not bool(mask.any()):
+            raise ValueError(f"sentinel_envs must be a non-empty boolean mask over the envs, got {sentinel_envs!r}")
+        self.policy = policy
+        self.frozen = copy.deepcopy(policy).requires_grad_(False)
+        self.register_buffer("sentinel_envs", mask)
+        self.sentinel_key = sentinel_key
+        self.in_keys = list(policy.in_keys)
+        self.out_keys = list(policy.out_keys) + [sentinel_key]
+
+    @classmethod
+    def with_share(cls, policy, num_envs: int, share: float = 0.1, **kwargs) -> SentinelPolicy:
+        """The last ``max(1, round(share · num_envs))`` of ``num_envs`` envs as sentinels."""
+        if not 0.0 < share < 1.0:
+            raise ValueError(f"share must be in (0, 1), got {share!r}")
+        n = max(1, round(share * num_envs))
+        if n >= num_envs:
+            raise ValueError(f"a share of {share} of {num_envs} envs leaves the learner none")
+        return cls(policy, torch.arange(num_envs) >= num_envs - n, **kwargs)
+
+    @property
+    def share(self) -> float:
+        return float(self.sentinel_envs.float().mean())
+
+    @torch.no_grad()
+    def refresh(self, iteration: int | None = None) -> None:
+        """Copy the live actor's weights into the frozen copy (at an arming)."""
+        self.frozen.load_state_dict(self.policy.state_dict())
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        mask = self.sentinel_envs
+        lead = tensordict.batch_size[: mask.ndim]
+        if tuple(lead) != tuple(mask.shape):
+            raise ValueError(f"the batch's env dimensions {list(lead)} do not match sentinel_envs {list(mask.shape)}")
+        before = set(tensordict.keys(True, True))
+        live = self.policy(tensordict.copy())
+        frozen = self.frozen(tensordict.copy())
+        for key in set(live.keys(True, True)) - before:
+            a, b = live.get(key), frozen.get(key)
+            m = mask.reshape(*mask.shape, *(1,) * (a.ndim - mask.ndim)).to(a.device)
+            tensordict.set(key, torch.where(m, b, a))
+        flag = mask.reshape(*mask.shape, *(1,) * (tensordict.batch_dims - mask.ndim)).expand(tensordict.batch_size)
+        tensordict.set(self.sentinel_key, flag.clone())
+        return tensordict
