@@ -94,10 +94,9 @@ class SentinelPolicy(TensorDictModuleBase):
         lead = tensordict.batch_size[: mask.ndim]
         if tuple(lead) != tuple(mask.shape):
             raise ValueError(f"the batch's env dimensions {list(lead)} do not match sentinel_envs {list(mask.shape)}")
-        before = set(tensordict.keys(True, True))
         live = self.policy(tensordict.copy())
         frozen = self.frozen(tensordict.copy())
-        for key in set(live.keys(True, True)) - before:
+        for key in self.policy.out_keys:  # what the actor writes: the action, its distribution, its log-prob
             a, b = live.get(key), frozen.get(key)
             m = mask.reshape(*mask.shape, *(1,) * (a.ndim - mask.ndim)).to(a.device)
             tensordict.set(key, torch.where(m, b, a))
