@@ -3,9 +3,11 @@
 The TorchRL path routes by env index (:class:`~torchrl_nsd.collectors.SentinelPolicy`). The seed
 engine's rollout has no per-env policy, so here the sentinels are what the issue calls "a second
 small collector": :class:`SentinelObserver` owns a :class:`~torchrl_nsd.engines.SeedBatchedRunner`
-of ``num_sentinels`` envs per seed that never learns. At each arming of seed ``j``'s schedule it
-copies seed ``j``'s current parameters θ_ī into it, and from then on collects, at every iteration
-and under the same drift clock, ``num_sentinels`` episodes of that frozen policy. The learner keeps
+of ``num_sentinels`` envs per seed that never learns. At each arming of seed ``j``'s schedule
+(``refresh="arming"``), or at the first store iteration of each of its 2k windows
+(``refresh="window"``), it copies seed ``j``'s current parameters into it, and collects, at every
+armed iteration and under the learner's drift (same schedule, same clock), ``num_sentinels``
+episodes of that frozen policy. The learner keeps
 its own ``cfg.num_envs`` envs: run it with ``N − num_sentinels`` to spend the same env steps as a
 routed batch of ``N`` whose sentinel rows are masked out of the loss (that is the cost of ε).
 
@@ -15,7 +17,10 @@ sentinel returns of ``D_i`` against those of ``D_{i−k}``
 (:func:`~torchrl_nsd.detection.sentinel_change_test`, here on batches that hold only sentinel
 rows, i.e. :func:`~torchrl_nsd.detection.returns_change_test`). Under H0 both samples are i.i.d.
 episodes of one frozen policy in one environment, whatever the learner did in between: the
-test's size is the bootstrap's, and the tests of a window use disjoint batches.
+test's size is the bootstrap's, and the tests of a window use disjoint batches. With
+``refresh="window"`` the frozen policy is chosen from the data before the window, so given it the
+window's tests are again exact and independent, and the CUSUM's input stays i.i.d. Bernoulli(α)
+(Eq. 27); the sentinels then lag the learner by at most 2k iterations instead of since ī.
 
 Nothing of the learner's run changes: the observer draws only from its own runner's streams
 (seeds ``s + SENTINEL_SEED_OFFSET``) and its own bootstrap generators.
@@ -40,6 +45,7 @@ import functools
 import torch
 
 from ..._trajectories import episode_returns
+from ..._validation import check_choice
 from ...detection.change_tests import returns_change_test
 from ...detection.schedule import NSDSchedule
 from .observers import BOOTSTRAP_SEED_OFFSET, batch_rows, observer_schedules
@@ -56,6 +62,8 @@ class SentinelObserver:
 
     Args:
         num_sentinels: sentinel episodes per seed and iteration (ε·N of a routed batch).
+        refresh: ``"arming"`` (the frozen copy is the policy at each (re-)arming) or ``"window"``
+            (the policy at the start of each 2k window).
         name: the detector's name in the results.
         **schedule_overrides: passed to :func:`observer_schedules` (e.g. ``threshold=``).
 
@@ -66,9 +74,11 @@ class SentinelObserver:
         sentinel: the sentinel runner (``None`` before :meth:`bind`).
     """
 
-    def __init__(self, *, num_sentinels: int = 10, name: str = "sentinel", **schedule_overrides):
+    def __init__(self, *, num_sentinels: int = 10, refresh: str = "arming", name: str = "sentinel",
+                 **schedule_overrides):
         if int(num_sentinels) < 2:
             raise ValueError(f"num_sentinels must be at least 2 (a two-sample test), got {num_sentinels!r}")
+        self.refresh = check_choice("refresh", refresh, ("arming", "window"))
         self.num_sentinels, self.name, self.overrides = int(num_sentinels), name, schedule_overrides
         self.schedules: list[NSDSchedule] = []
         self.returns: dict[int, torch.Tensor] = {}
@@ -86,8 +96,9 @@ class SentinelObserver:
             device=runner.device,
         )
         self.schedules = observer_schedules(runner, **self.overrides)
-        for j, sched in enumerate(self.schedules):
-            sched.on_arm.append(functools.partial(self._refresh, j))
+        if self.refresh == "arming":
+            for j, sched in enumerate(self.schedules):
+                sched.on_arm.append(functools.partial(self._refresh, j))
         self.generators = [torch.Generator().manual_seed(s + BOOTSTRAP_SEED_OFFSET) for s in seeds]
 
     def _refresh(self, j: int, iteration: int) -> None:
@@ -97,12 +108,19 @@ class SentinelObserver:
     def on_iteration(self, runner, batch) -> None:
         self._runner = runner
         learner = [float(episode_returns(batch_rows(batch, j)).mean()) for j in range(len(self.schedules))]
+        starts = [not s.history or s.history[-1].role != "store" for s in self.schedules]
         records = [s.begin_iteration(r) for s, r in zip(self.schedules, learner)]  # arms (and refreshes) if due
+        if self.refresh == "window":  # the first store iteration of a window: its sentinels start from θ_i
+            for j, (rec, start) in enumerate(zip(records, starts)):
+                if rec.role == "store" and start:
+                    self._refresh(j, rec.iteration)
         if not any(s.armed for s in self.schedules):
             for s, rec in zip(self.schedules, records):
                 s.end_iteration(rec)
             return
-        self.sentinel.iteration = runner.iteration  # the same drift clock
+        self.sentinel.iteration = runner.iteration  # the same drift clock, and the learner's drift
+        for mine, theirs in zip(self.sentinel.drift, runner.drift):  # (a forked control run has none)
+            mine.schedule = theirs.schedule
         sb = self.sentinel.collect()
         rows = [batch_rows(sb, j) for j in range(len(self.schedules))]
         self.returns[runner.iteration] = torch.stack([episode_returns(r, dtype=torch.float64) for r in rows])
