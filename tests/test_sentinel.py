@@ -91,8 +91,9 @@ def test_sentinel_policy_routes_by_env_and_writes_the_acting_log_prob():
 
 
 def test_detector_runs_the_sentinel_test_on_a_collectors_batches():
-    """NonStationarityDetector(test="sentinel") with a SentinelPolicy refreshed at arming: every test
-    runs on the sentinel episodes only (ess = their number), and the frozen copy is the actor at ī."""
+    """NonStationarityDetector(test="sentinel") with a SentinelPolicy prepared after each update: every
+    test runs on the sentinel episodes only (ess = their number), and the frozen copy is re-taken
+    exactly before the first batch of the arming (ī = 1) and of each window (5, 9)."""
     torch.manual_seed(0)
     env = VectorPendulumEnv(num_envs=8, max_steps=10, seed=0)
     actor = make_policy(env)
@@ -100,24 +101,30 @@ def test_detector_runs_the_sentinel_test_on_a_collectors_batches():
     opt = torch.optim.Adam(actor.parameters(), lr=0.05)
     detector = NonStationarityDetector(actor, window=2, activation=1, num_resamples=100, optimizer=opt,
                                        regime_lr=None, test="sentinel")
-    detector.schedule.on_arm.append(policy.refresh)
-    collector = Collector(env, policy, frames_per_batch=80, total_frames=80 * 7, reset_at_each_iter=True,
+    collector = Collector(env, policy, frames_per_batch=80, total_frames=80 * 10, reset_at_each_iter=True,
                           auto_register_policy_transforms=False)
-    at_arming = None
-    for batch in collector:
+    refreshed, frozen_locs = [], []
+    probe = TensorDict({"observation": torch.randn(4, 3, generator=torch.Generator().manual_seed(1))}, [4])
+    for i, batch in enumerate(collector):
+        rows = sentinel_rows(batch)
+        # the sentinel rows were collected by the copy as it stood before this batch
+        assert torch.allclose(batch["loc"][rows], policy.frozen(batch[rows].select("observation").clone())["loc"])
         detector.step(batch)
-        if detector.history[-1].iteration == 1:
-            at_arming = [p.detach().clone() for p in actor.parameters()]
-        learner = batch[~sentinel_rows(batch)]
+        learner = batch[~rows]
         log_prob = actor.get_dist(learner.select("observation").clone()).log_prob(learner["action"])
         loss = -(log_prob * learner["next", "reward"].squeeze(-1)).mean()  # on the learner's rows only
         opt.zero_grad()
         loss.backward()
         opt.step()
+        if policy.prepare(detector.schedule):
+            refreshed.append(i + 1)
+            assert all(torch.equal(a, b) for a, b in zip(policy.frozen.parameters(), actor.parameters()))
+        frozen_locs.append(policy.frozen(probe.clone())["loc"])
+    assert refreshed == [1, 5, 9]
+    # between refreshes the copy does not move while the actor learns
+    assert torch.equal(frozen_locs[1], frozen_locs[3]) and not torch.equal(frozen_locs[3], frozen_locs[4])
     tests = [r for r in detector.history if r.role == "test"]
-    assert len(tests) == 2 and all(r.skipped is None and not r.degenerate and r.ess == 2.0 for r in tests)
-    assert all(torch.equal(a, b) for a, b in zip(policy.frozen.parameters(), at_arming))
-    assert not all(torch.equal(a, b) for a, b in zip(actor.parameters(), at_arming))
+    assert len(tests) == 4 and all(r.skipped is None and not r.degenerate and r.ess == 2.0 for r in tests)
 
 
 class _NeverPlain(ReturnsTestObserver):

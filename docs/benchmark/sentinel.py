@@ -143,13 +143,23 @@ def rate(flags):
     return p, (math.sqrt(p * (1 - p) / n) if n else math.nan), n
 
 
+def load(paths):
+    """The saved runs of ``paths`` (one run of the script each, disjoint seeds), pooled by seed."""
+    parts = [torch.load(p, weights_only=False) for p in paths]
+    rows = {key: tuple(sum((p["rows"][key][r] for p in parts), []) for r in (0, 1)) for key in parts[0]["rows"]}
+    returns = {name: sum((p["returns"][name] for p in parts), []) for name in parts[0]["returns"]}
+    sent_returns = {k: {i: torch.cat([p["sent_returns"][k][i] for p in parts]) for i in parts[0]["sent_returns"][k]}
+                    for k in parts[0]["sent_returns"]}
+    return rows, returns, sent_returns, sum((p["seeds"] for p in parts), [])
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="0-23")
     ap.add_argument("--sentinels", type=int, default=10)
     ap.add_argument("--iterations", type=int, default=160)
     ap.add_argument("--save", default=None, help="write the recorded tests and returns here (torch.save)")
-    ap.add_argument("--load", default=None, help="report from a --save file instead of running")
+    ap.add_argument("--load", default=None, help="report from --save files (comma-separated: their seeds pooled)")
     args = ap.parse_args()
     seeds = parse_seeds(args.seeds)
     torch.set_num_threads(1)
@@ -161,8 +171,7 @@ def main():
     onset, act, n = base_cfg.drift_onset, base_cfg.activation, base_cfg.num_envs
     sent_cfg = dataclasses.replace(base_cfg, num_envs=n - args.sentinels)
     if args.load:
-        saved = torch.load(args.load, weights_only=False)
-        rows, returns, sent_returns, seeds = saved["rows"], saved["returns"], saved["sent_returns"], saved["seeds"]
+        rows, returns, sent_returns, seeds = load(args.load.split(","))
     else:
         runs = {}
         for name, cfg, ns in (("sent", sent_cfg, args.sentinels), ("base", base_cfg, 0)):

@@ -4,8 +4,18 @@
 by env index: the envs of ``sentinel_envs`` act with a frozen copy of the actor, the others with
 the live actor; every output entry (action, distribution parameters, the behaviour log-probability)
 is the one of the policy that actually acted, and ``"sentinel"`` says which (per env, copied into
-every step). :meth:`SentinelPolicy.refresh` copies the live weights into the frozen copy; register
-it as the detector's ``on_arm`` callback so the copy is the policy at each (re-)arming.
+every step). :meth:`SentinelPolicy.refresh` copies the live weights into the frozen copy.
+
+When to refresh. The two batches a test compares must hold sentinel episodes of *one* frozen
+policy, so the copy may change only before the first batch of an arming or of a 2k window (the
+store half's first iteration). :meth:`SentinelPolicy.prepare`, called after each detector step and
+policy update (before the next collection), does that: it refreshes when the next batch starts an
+arming (an integer ī, or the re-arming ``rearm_after`` after an alarm) or, with
+``every_window=True`` (default), any 2k window, so that the sentinels lag the learner by at most 2k
+iterations (measured in ``docs/benchmark/sentinel.md``: the policy frozen at ī had no power on the
+ramp at i* = 100, the one refreshed per window 96 %). With episodes that span batches, an episode
+under way at a refresh mixes two policies: use rows that start episodes (``reset_at_each_iter=True``
+or fixed horizons).
 
 The sentinel rows are what :func:`~torchrl_nsd.detection.sentinel_change_test` (``test="sentinel"``)
 compares; under H0 their returns are i.i.d. whatever the learner does. They are **not** on-policy
@@ -86,8 +96,32 @@ class SentinelPolicy(TensorDictModuleBase):
 
     @torch.no_grad()
     def refresh(self, iteration: int | None = None) -> None:
-        """Copy the live actor's weights into the frozen copy (at an arming)."""
+        """Copy the live actor's weights into the frozen copy."""
         self.frozen.load_state_dict(self.policy.state_dict())
+
+    def prepare(self, schedule, *, every_window: bool = True) -> bool:
+        """Refresh if ``schedule``'s next batch starts an arming (or, ``every_window``, a 2k window).
+
+        Call it after each detector step and policy update, before the next collection.
+        ``schedule`` is the detector's :class:`~torchrl_nsd.detection.NSDSchedule`
+        (``detector.schedule``); an ``activation="auto"`` arming cannot be foreseen and is not
+        prepared for. Returns whether it refreshed.
+        """
+        nxt = schedule.iteration
+        if not schedule.armed:
+            last = schedule.detections[-1] if schedule.detections else None
+            if schedule.activation == "auto":
+                due = False
+            elif last is None:
+                due = not schedule.armed_once and nxt >= schedule.activation
+            else:
+                due = nxt - last >= schedule.rearm_after
+        else:
+            cusum = schedule.cusum
+            due = every_window and cusum.role(nxt) == "store" and cusum.role(nxt - 1) != "store"
+        if due:
+            self.refresh(nxt)
+        return due
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         mask = self.sentinel_envs
