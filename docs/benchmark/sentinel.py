@@ -40,6 +40,7 @@ import torch
 from torchrl_nsd.detection import WindowedCUSUM, bootstrap_mean_test
 from torchrl_nsd.engines import SeedBatchedRunner
 from torchrl_nsd.experiments.benchmark import NoAdaptation, ReturnsTestObserver, SentinelObserver, benchmark_scenarios
+from torchrl_nsd.experiments.benchmark.metrics import simulate_cusum_false_alarms
 from torchrl_nsd.experiments.benchmark.observers import observer_schedules
 
 K_WINDOW, K_ALARM, NEVER, WITHIN = 10, 3, 10**6, 20
@@ -196,20 +197,20 @@ def main():
           f"α = {base_cfg.alpha}, ī = {act}, i* = {onset}, {args.iterations} iterations")
 
     print("\nsize: tests with no change (drift runs before i*, control runs from i* on)")
-    head = f"{'learner':7} {'detector':12} {'tests':>6} {'tested%':>8} {'reject%':>8} {'± SE':>6}  (α = 5 %)"
+    head = f"{'learner':7} {'detector':18} {'tests':>6} {'tested%':>8} {'reject%':>8} {'± SE':>6}  (α = 5 %)"
     print(head + "\n" + "-" * len(head))
     for (name, det), (d, c) in rows.items():
         h0 = [t for s in d for t in s if t[0] < onset] + [t for s in c for t in s if t[0] >= onset]
         tested = [t for t in h0 if t[1]]
         p, se, _ = rate([t[2] for t in tested])
-        print(f"{name:7} {det:12} {len(h0):6d} {100 * len(tested) / len(h0):8.1f} {100 * p:8.2f} {100 * se:6.2f}")
+        print(f"{name:7} {det:18} {len(h0):6d} {100 * len(tested) / len(h0):8.1f} {100 * p:8.2f} {100 * se:6.2f}")
 
     print(f"\nthe ramp's tests (i* + k … i* + 2k − 1: D_i against D_(i−k), both in the ramp), drift runs")
     for (name, det), (d, c) in rows.items():
         ramp = [t for s in d for t in s if onset + K_WINDOW <= t[0] < onset + 2 * K_WINDOW]
         tested = [t for t in ramp if t[1]]
         p, se, _ = rate([t[2] for t in tested])
-        print(f"  {name:7} {det:12} tests {len(ramp):4d}  tested {100 * len(tested) / max(1, len(ramp)):5.1f} %  "
+        print(f"  {name:7} {det:18} tests {len(ramp):4d}  tested {100 * len(tested) / max(1, len(ramp)):5.1f} %  "
               f"reject {100 * p:5.1f} % ± {100 * se:4.1f}")
 
     tests_per_seed = sorted({t[0] for t in rows[("sent", "sentinel_arm")][1][0]})
@@ -217,7 +218,7 @@ def main():
     print(f"\nfirst alarm per seed, K = {K_ALARM} replayed (None: no alarm); detected = first alarm in "
           f"[i*, i* + {WITHIN}]; theory: P(false alarm in a control run) = {100 * p_th:.2f} % ± {100 * se_th:.2f} "
           f"(independent size-α tests at the same {len(tests_per_seed)} test iterations)")
-    head = (f"{'learner':7} {'detector':12} {'FA<i*':>6} {'detected':>8} {'± SE':>5} {'med delay':>9} "
+    head = (f"{'learner':7} {'detector':18} {'FA<i*':>6} {'detected':>8} {'± SE':>5} {'med delay':>9} "
             f"{'ctrl FA':>7}")
     print(head + "\n" + "-" * len(head))
     for (name, det), (d, c) in rows.items():
@@ -227,10 +228,18 @@ def main():
         hit = [a is not None and onset <= a <= onset + WITHIN for a in fa_d]
         p, se, _ = rate(hit)
         delays = [a - onset for a, h in zip(fa_d, hit) if h]
-        print(f"{name:7} {det:12} {early:3d}/{S:<2d} {100 * p:7.1f}% {100 * se:5.1f} "
+        print(f"{name:7} {det:18} {early:3d}/{S:<2d} {100 * p:7.1f}% {100 * se:5.1f} "
               f"{statistics.median(delays) if delays else math.nan:9.1f} "
               f"{sum(a is not None for a in fa_c):3d}/{S:<2d}")
         print(f"        drift {fa_d}\n        ctrl  {fa_c}")
+    armed = args.iterations - act
+    th, th_se = simulate_cusum_false_alarms(armed, window=K_WINDOW, threshold=K_ALARM, alpha=base_cfg.alpha,
+                                            rearm_after=base_cfg.rearm_after, reps=4000)
+    print(f"\nfalse alarms per 1000 armed iterations of the control runs (first alarms, {S} × {armed} iterations); "
+          f"theory (independent size-α tests, re-armed after {base_cfg.rearm_after}): {th:.2f} ± {th_se:.2f}")
+    for (name, det), (d, c) in rows.items():
+        fa_c = [first_alarm(s, act) for s in c]
+        print(f"  {name:7} {det:18} {1000 * sum(a is not None for a in fa_c) / (S * armed):6.2f}")
 
     print("\nwhat the sentinels cost the learner: its mean return per iteration (control runs: no drift)")
     for lo, hi in ((0, act), (act, onset), (onset, args.iterations), (0, args.iterations)):
