@@ -48,7 +48,7 @@ class ChangeTestResult:
 
     @property
     def outcome(self) -> int:
-        """Te of Eq. 10: +1 when H0 is rejected, −1 otherwise."""
+        """Te of Eq. 10, +1 when H0 is rejected and −1 otherwise."""
         return 1 if self.reject else -1
 
 

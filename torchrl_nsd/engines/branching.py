@@ -79,7 +79,7 @@ def run_branched(configs: Sequence[NSDConfig], seeds: Sequence[int], *, progress
         device: where the runners train (:class:`~torchrl_nsd.engines.SeedBatchedRunner`'s ``device``).
 
     Returns:
-        Per configuration, one :class:`~torchrl_nsd.engines.RunResult` per seed, as
+        Per configuration, one :class:`~torchrl_nsd.engines.result.RunResult` per seed, as
         ``SeedBatchedRunner(cfg, seeds).run()`` returns them (``seconds``: the run's own
         branch, without the prefixes it shares).
     """

@@ -71,7 +71,7 @@ def table4_rows(runs: Sequence[SweepRun], results: Sequence[RunResult | None]) -
     """Table 4 from the PG-NSD-RL (``"nsd_rl"``) runs, one row per configuration, in run order.
 
     Args:
-        runs: the sweep's runs (:attr:`SweepOutcome.runs`).
+        runs: the sweep's runs (:attr:`~torchrl_nsd.experiments.sweep.SweepOutcome.runs`).
         results: their results, aligned with ``runs`` (``None`` entries are left out).
 
     Examples:

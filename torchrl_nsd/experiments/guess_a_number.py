@@ -323,7 +323,7 @@ class SizePoint:
 
     @property
     def size(self) -> float:
-        """Fraction of the tests that reject H0 (which holds): the type I error."""
+        """The type I error, the fraction of the tests that reject H0 (which holds)."""
         return self.rejections / self.num_tests
 
     @property
@@ -334,8 +334,8 @@ class SizePoint:
 
     @property
     def z_versus_paper(self) -> float | None:
-        """(p̂ − paper) / sqrt(paper (1 − paper) / tests): the z-score of our count if the true size
-        were the paper's value (``None`` without a paper value; ±inf for a paper value of 0 or 1)."""
+        """The z-score of our count if the true size were the paper's value, (p̂ − paper) / sqrt(paper (1 − paper) / tests)
+        (``None`` without a paper value; ±inf for a paper value of 0 or 1)."""
         if self.paper is None:
             return None
         se = math.sqrt(self.paper * (1.0 - self.paper) / self.num_tests)
@@ -344,7 +344,7 @@ class SizePoint:
 
     @property
     def matches_paper(self) -> bool | None:
-        """|z_versus_paper| ≤ 2: our estimate is within binomial error of the paper's value."""
+        """Whether ``|z_versus_paper| ≤ 2``, i.e. our estimate is within binomial error of the paper's value."""
         z = self.z_versus_paper
         return None if z is None else abs(z) <= 2.0
 

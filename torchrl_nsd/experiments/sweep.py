@@ -55,7 +55,7 @@ GPOMDP_REVISION = 2
 """Bump when the meaning or layout of a stored result changes: every hash changes with it."""
 
 ENGINES = ("batched", "trainer")
-"""How runs execute: ``"batched"``, many seeds of one configuration as one batched program
+"""How runs execute, one of two engines. ``"batched"``, many seeds of one configuration as one batched program
 (:class:`~torchrl_nsd.engines.seed_batched.SeedBatchedRunner`, the fast default), or
 ``"trainer"``, one TorchRL :class:`~torchrl.trainers.Trainer` per run
 (:func:`~torchrl_nsd.make_nsd_trainer`). The two draw their random numbers differently

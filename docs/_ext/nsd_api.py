@@ -1,0 +1,266 @@
+"""The API reference pages, generated from ``torchrl_nsd.__all__`` (and each subpackage's ``__all__``).
+
+Every public name is placed on the page of the concept its subpackage names (envs and drift,
+estimators, detection, hooks, adaptation, objectives, engines, experiments), so a name added to or
+removed from ``__all__`` appears on or leaves its page with no hand-kept list. A public name whose
+subpackage has no page is an error (``tests/test_docs_api.py`` runs :func:`api_pages` without Sphinx).
+"""
+from __future__ import annotations
+
+import importlib
+import inspect
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class Group:
+    """One page of the reference: a concept, the subpackages whose names it shows, a sentence on it."""
+
+    slug: str
+    title: str
+    packages: tuple[str, ...]
+    intro: str
+    modules: tuple[str, ...] = field(default=())  # documented whole (their own ``__all__``), e.g. experiments
+
+
+GROUPS = (
+    Group("envs", "Envs and drift", ("torchrl_nsd.envs",),
+          "Non-stationarity for any TorchRL env: drift schedules ν(i) (Eq. 28–29), the transform that injects "
+          "them, a scheduled change of an env's physics, and the batched Pendulum and Mountain Car tasks of "
+          "Section 6."),
+    Group("estimators", "Estimators", ("torchrl_nsd.estimators",),
+          "Per-decision importance sampling of the undiscounted return (Eq. 5–7) and the complete episodes "
+          "it reads out of any collector batch."),
+    Group("detection", "Detection", ("torchrl_nsd.detection",),
+          "The statistics of Algorithm 1: the two-sample bootstrap test Te (Eq. 10), the Rényi-optimal "
+          "target policy π_μ (Eq. 14–24), the windowed CUSUM and its ARL0 (Eq. 25–27), the schedule that "
+          "arms, stores, tests and alarms, and the baseline detectors."),
+    Group("hooks", "Hooks", ("torchrl_nsd.hooks",),
+          "TorchRL trainer hooks (each also usable as ``hook.step(batch)`` in a plain loop): NSD-RL's "
+          "detector, Page–Hinkley/ADWIN's, the per-iteration recorder and the RNG checkpoint."),
+    Group("adaptation", "Adaptation", ("torchrl_nsd.adaptation",),
+          "What happens when the detector arms and on an alarm (Section 5): the regime learning rate and "
+          "the optimizer reset, or shrink-and-perturb."),
+    Group("objectives", "Objectives", ("torchrl_nsd.objectives",),
+          "The G(PO)MDP policy-gradient loss with the average discounted reward baseline (Eq. 2, Section 6)."),
+    Group("engines", "Engines and collectors", ("torchrl_nsd.engines", "torchrl_nsd.collectors"),
+          "A plain TorchRL ``Trainer`` composed with the hooks (Table 3 defaults), many seeds as one batched "
+          "program, configurations sharing their training prefixes, and the whole-horizon collector."),
+    Group("experiments", "Experiments", (),
+          "The paper's experiments: Guess a Number (Tables 1–2), one detection run, the multi-seed sweep "
+          "(Table 4, Figure 1) and the detector benchmark.",
+          modules=("torchrl_nsd.experiments.single_run", "torchrl_nsd.experiments.guess_a_number",
+                   "torchrl_nsd.experiments.scenarios", "torchrl_nsd.experiments.sweep",
+                   "torchrl_nsd.experiments.reproduce", "torchrl_nsd.experiments.aggregate",
+                   "torchrl_nsd.experiments.benchmark", "torchrl_nsd.experiments.plotting",
+                   "torchrl_nsd.experiments.stats")),
+)
+
+
+def _directive(obj) -> str:
+    if inspect.isclass(obj):
+        return "autoclass"
+    if callable(obj):
+        return "autofunction"
+    return "autodata"
+
+
+def group_of(name: str, obj, packages: dict[str, list[str]]) -> Group:
+    """The group of a top-level name: the first group whose subpackage exports it, else its defining module's."""
+    for group in GROUPS:
+        if any(name in packages[p] for p in group.packages):
+            return group
+    module = getattr(obj, "__module__", "") or ""
+    for group in GROUPS:
+        if any(module == p or module.startswith(p + ".") for p in group.packages + group.modules):
+            return group
+    raise LookupError(f"torchrl_nsd.{name} (module {module!r}) belongs to no page of docs/_ext/nsd_api.py: "
+                      "add its subpackage to a Group")
+
+
+def _entries(qualified: str, obj) -> list[str]:
+    lines = [f".. {_directive(obj)}:: {qualified}"]
+    if inspect.isclass(obj):
+        lines.append("   :members:")
+    return lines + [""]
+
+
+def _module_names(module_name: str) -> list[str]:
+    module = importlib.import_module(module_name)
+    return list(getattr(module, "__all__", []))
+
+
+def api_pages() -> dict[str, str]:
+    """``{slug: reStructuredText}`` for every group: what ``docs/api/`` holds after a build.
+
+    Each object is documented once, under its first public name: ``torchrl_nsd.X`` for the names of
+    ``torchrl_nsd.__all__``, then ``torchrl_nsd.<subpackage>.X`` for the rest of each subpackage's
+    ``__all__``, then the experiments' modules (names each defines in its ``__all__``).
+    """
+    top = importlib.import_module("torchrl_nsd")
+    packages = {p: _module_names(p) for g in GROUPS for p in g.packages}
+    by_group: dict[str, list[str]] = {g.slug: [] for g in GROUPS}
+    for name in top.__all__:
+        by_group[group_of(name, getattr(top, name), packages).slug].append(name)
+    seen = {id(getattr(top, n)) for n in top.__all__}
+    pages = {}
+    for group in GROUPS:
+        names = sorted(by_group[group.slug], key=str.lower)
+        text = [group.title, "=" * len(group.title), "", group.intro, ""]
+        if names:
+            text += _section("Exported from ``torchrl_nsd``", "torchrl_nsd", top, names)
+        for package in group.packages:
+            module = importlib.import_module(package)
+            extra = sorted((n for n in packages[package] if id(getattr(module, n)) not in seen), key=str.lower)
+            seen |= {id(getattr(module, n)) for n in extra}
+            if extra:
+                text += _section(f"Also in ``{package}``", package, module, extra)
+        for module_name in group.modules:
+            module = importlib.import_module(module_name)
+            own = [n for n in _module_names(module_name) if id(getattr(module, n)) not in seen]
+            seen |= {id(getattr(module, n)) for n in own}
+            text += _section(f"``{module_name}``", module_name, module, own, automodule=True)
+        pages[group.slug] = "\n".join(text)
+    return pages
+
+
+def _section(heading: str, prefix: str, module, names: list[str], automodule: bool = False) -> list[str]:
+    text = [heading, "-" * len(heading), ""]
+    if automodule:  # the module's docstring, then its names
+        text += [f".. automodule:: {prefix}", ""]
+    text += [f".. currentmodule:: {prefix}", ""]
+    if names:
+        text += [".. autosummary::", "", *(f"   {n}" for n in names), ""]
+    for n in names:
+        text += _entries(f"{prefix}.{n}", getattr(module, n))
+    return text
+
+
+def documented_names(pages: dict[str, str]) -> list[str]:
+    """Every fully qualified name an ``auto*`` directive of ``pages`` documents (modules excluded)."""
+    import re
+
+    return [m.group(2) for text in pages.values()
+            for m in re.finditer(r"^\.\. auto(class|function|data|exception):: (\S+)$", text, flags=re.M)]
+
+
+def write_api_pages(folder: str | Path) -> list[Path]:
+    """Write :func:`api_pages` into ``folder`` (``docs/api/``), removing pages of groups that are gone."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    pages = api_pages()
+    for stale in folder.glob("*.rst"):
+        if stale.stem not in pages:
+            stale.unlink()
+    written = []
+    for slug, text in pages.items():
+        path = folder / f"{slug}.rst"
+        if not path.exists() or path.read_text() != text:  # unchanged pages keep their mtime: no rebuild
+            path.write_text(text)
+        written.append(path)
+    return written
+
+
+# --- Sphinx side: references to the project's names under another path ---------------------------
+
+def _lookup(path: str):
+    """The object a dotted path names (``torchrl_nsd.detection.schedule.NSDSchedule``), or ``None``."""
+    parts = path.split(".")
+    for cut in range(len(parts), 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:cut]))
+        except ImportError:
+            continue
+        try:
+            for attr in parts[cut:]:
+                obj = getattr(obj, attr)
+        except AttributeError:
+            return None
+        return obj
+    return None
+
+
+_PRIMITIVES = (int, float, str, bool, bytes, type(None))
+
+
+def resolve_alias(app, env, node, contnode):
+    """``missing-reference``: a reference to a project object documented under another name links there.
+
+    ``:class:`torchrl_nsd.detection.NSDSchedule``` and ``:class:`NSDConfig``` (inside
+    ``torchrl_nsd.experiments.sweep``) name objects the reference documents as ``torchrl_nsd.NSDSchedule``
+    and ``torchrl_nsd.NSDConfig``: they link to that entry. A reference to an object that exists but is not
+    documented (private helpers, undocumented methods) renders as plain code. A reference to nothing that
+    exists stays a warning, so a stale name fails the build.
+    """
+    if node.get("refdomain") != "py":
+        return None
+    target = node["reftarget"]
+    module, klass = node.get("py:module") or "", node.get("py:class") or ""
+    candidates = [f"{module}.{klass}.{target}" if klass else None, f"{module}.{target}" if module else None]
+    source = str(node.source or "")  # "<file>:docstring of torchrl_nsd.detection.cusum.threshold_for_arl0"
+    if "docstring of " in source:  # the names around the object's own definition
+        where = source.split("docstring of ", 1)[1].split(":")[0].split(".")
+        candidates += [".".join(where[:cut] + [target]) for cut in range(len(where), 1, -1)]
+        for cut in range(len(where), 1, -1):  # and the module that defines it (a package re-exports it)
+            home = getattr(_lookup(".".join(where[:cut])), "__module__", None)
+            if isinstance(home, str):
+                candidates.append(f"{home}.{target}")
+                break
+    candidates += [target, f"torchrl_nsd.{target}"]
+    for candidate in filter(None, candidates):
+        if not candidate.startswith("torchrl_nsd"):
+            continue
+        entry = env.get_domain("py").objects.get(candidate)
+        if entry is not None:  # documented under exactly this name (e.g. an ``Attributes:`` field)
+            from sphinx.util.nodes import make_refnode
+
+            return make_refnode(app.builder, node["refdoc"], entry.docname, entry.node_id, contnode, candidate)
+        obj = _lookup(candidate)
+        if obj is None and candidate.count(".") and _lookup(candidate.rsplit(".", 1)[0]) is None:
+            continue
+        if obj is None:  # e.g. an instance attribute set in __init__: the class exists, the name is its field
+            owner = _lookup(candidate.rsplit(".", 1)[0])
+            if not inspect.isclass(owner) or target.rsplit(".", 1)[-1] not in _instance_fields(owner):
+                continue
+            return contnode
+        entry = None if isinstance(obj, _PRIMITIVES) else _documented(env).get(id(obj))
+        if entry is None:
+            return contnode  # exists, not on a page: plain text
+        from sphinx.util.nodes import make_refnode
+
+        return make_refnode(app.builder, node["refdoc"], entry.docname, entry.node_id, contnode, entry.node_id)
+    return None
+
+
+def _instance_fields(klass) -> set[str]:
+    fields = set(getattr(klass, "__annotations__", {}))
+    try:
+        fields |= set(inspect.getsource(klass).replace("self.", " self.").split())  # cheap: names after self.
+    except (OSError, TypeError):
+        pass
+    return {f.removeprefix("self.").split("=")[0].split(".")[0].strip(",():[]") for f in fields}
+
+
+def _documented(env) -> dict:
+    cache = getattr(env, "_nsd_documented", None)
+    if cache is None:
+        cache = {}
+        for fullname, entry in env.get_domain("py").objects.items():
+            obj = _lookup(fullname) if fullname.startswith("torchrl_nsd") else None
+            if obj is not None and not isinstance(obj, _PRIMITIVES):
+                cache.setdefault(id(obj), entry)
+        env._nsd_documented = cache
+    return cache
+
+
+def drop_inherited_type_docs(app, what, name, obj, options, lines):
+    """``autodoc-process-docstring``: a constant (a dict, a tuple) shows its own comment, not ``dict.__doc__``."""
+    if what == "data" and type(obj).__doc__ and "\n".join(lines).strip() == inspect.cleandoc(type(obj).__doc__):
+        lines.clear()
+
+
+def setup(app):
+    app.connect("missing-reference", resolve_alias)
+    app.connect("autodoc-process-docstring", drop_inherited_type_docs)
+    return {"parallel_read_safe": True, "parallel_write_safe": True}
