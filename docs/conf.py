@@ -41,7 +41,7 @@ html_static_path: list[str] = []
 root_doc = "index"
 exclude_patterns = [
     "_build", "_ext", "**/.ipynb_checkpoints", "jupyter_execute",
-    "reproduction/table4.md", "reproduction/avx2/table4.md",  # included by the reproduction pages
+    "reproduction/table4.md", "reproduction/avx2/table4.md",  # quoted by the pages around them
     "benchmark/runs",
 ]
 suppress_warnings = ["myst.header"]  # generated tables (results.md) start at a level-1 title and skip levels
