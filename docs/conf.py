@@ -81,3 +81,4 @@ nb_execution_timeout = 900
 nb_execution_raise_on_error = True
 nb_execution_show_tb = True
 nb_merge_streams = True
+nb_execution_in_temp = True  # a tutorial writes no file

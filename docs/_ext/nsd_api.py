@@ -165,20 +165,25 @@ def write_api_pages(folder: str | Path) -> list[Path]:
 # --- Sphinx side: references to the project's names under another path ---------------------------
 
 def _lookup(path: str):
-    """The object a dotted path names (``torchrl_nsd.detection.schedule.NSDSchedule``), or ``None``."""
+    """The object a dotted path names (``torchrl_nsd.detection.schedule.NSDSchedule``), or ``None``.
+
+    Attributes win over submodules of the same name (``torchrl_nsd.detection.returns_test`` is the
+    function the package exports, not the module it lives beside).
+    """
     parts = path.split(".")
-    for cut in range(len(parts), 0, -1):
+    try:
+        obj = importlib.import_module(parts[0])
+    except ImportError:
+        return None
+    for cut, part in enumerate(parts[1:], start=2):
+        if hasattr(obj, part):
+            obj = getattr(obj, part)
+            continue
         try:
             obj = importlib.import_module(".".join(parts[:cut]))
         except ImportError:
-            continue
-        try:
-            for attr in parts[cut:]:
-                obj = getattr(obj, attr)
-        except AttributeError:
             return None
-        return obj
-    return None
+    return obj
 
 
 _PRIMITIVES = (int, float, str, bool, bytes, type(None))
