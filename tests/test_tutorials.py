@@ -2,7 +2,8 @@
 
 Each tutorial is a notebook ``tutorials/NN_name.ipynb`` paired with a plain-Python source in
 jupytext's percent format ``tutorials/NN_name.py`` (edit either, then ``jupytext --sync``).
-The notebooks read ``NSD_TUTORIAL_FAST=1`` to shrink their budgets.
+The notebooks read ``NSD_TUTORIAL_FAST=1`` to shrink their budgets; the committed notebooks carry
+the outputs of a full run (``make notebooks``), which the docs render.
 """
 from __future__ import annotations
 
@@ -37,7 +38,29 @@ def test_notebook_and_source_are_paired_and_in_sync(path):
     assert _cells(nb) == _cells(py), f"{path.name} and {source.name} differ: run `jupytext --sync {path.name}`"
     for doc in (nb, py):
         assert doc.metadata["jupytext"]["formats"] == "ipynb,py:percent"
-    assert not any(cell.get("outputs") for cell in nb.cells if cell.cell_type == "code"), "commit notebooks without outputs"
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_committed_notebook_carries_its_full_run(path):
+    """A code host and ``make docs`` show the committed outputs: every code cell ran, without error,
+    top to bottom in one kernel, and the figures are there (``make notebooks`` writes them)."""
+    nb = nbformat.read(path, as_version=4)
+    code = [cell for cell in nb.cells if cell.cell_type == "code"]
+    counts = [cell.get("execution_count") for cell in code]
+    assert counts == list(range(1, len(code) + 1)), f"{path.name}: run `make notebooks` (execution counts {counts})"
+    outputs = [out for cell in code for out in cell.get("outputs", [])]
+    assert not [out for out in outputs if out.get("output_type") == "error"]
+    figures = [out for out in outputs if "image/png" in out.get("data", {})]
+    assert len(figures) >= MIN_FIGURES.get(path.stem, 1), f"{path.name} holds {len(figures)} figures"
+
+
+def test_the_sync_check_sees_an_edit_on_one_side(tmp_path):
+    """Editing the .py alone (or the notebook alone) breaks the pairing check above."""
+    path = NOTEBOOKS[0]
+    py = jupytext.read(path.with_suffix(".py"))
+    edited = next(cell for cell in py.cells if cell.cell_type == "code")
+    edited.source += "\nprint('edited on one side')"
+    assert _cells(jupytext.read(path)) != _cells(py)
 
 
 @pytest.mark.slow
