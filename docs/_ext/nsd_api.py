@@ -15,47 +15,24 @@ from pathlib import Path
 
 @dataclass(frozen=True)
 class Group:
-    """One page of the reference: a concept, the subpackages whose names it shows, a sentence on it."""
+    """One page of the reference: a concept and the subpackages whose names it shows.
+
+    The page opens with the subpackages' own docstrings (what the concept is, with its equations).
+    """
 
     slug: str
     title: str
     packages: tuple[str, ...]
-    intro: str
     modules: tuple[str, ...] = field(default=())  # documented whole (their own ``__all__``), e.g. experiments
 
 
-GROUPS = (
-    Group("envs", "Envs and drift", ("torchrl_nsd.envs",),
-          "Non-stationarity for any TorchRL env: drift schedules ν(i) (Eq. 28–29), the transform that injects "
-          "them, a scheduled change of an env's physics, and the batched Pendulum and Mountain Car tasks of "
-          "Section 6."),
-    Group("estimators", "Estimators", ("torchrl_nsd.estimators",),
-          "Per-decision importance sampling of the undiscounted return (Eq. 5–7) and the complete episodes "
-          "it reads out of any collector batch."),
-    Group("detection", "Detection", ("torchrl_nsd.detection",),
-          "The statistics of Algorithm 1: the two-sample bootstrap test Te (Eq. 10), the Rényi-optimal "
-          "target policy π_μ (Eq. 14–24), the windowed CUSUM and its ARL0 (Eq. 25–27), the schedule that "
-          "arms, stores, tests and alarms, and the baseline detectors."),
-    Group("hooks", "Hooks", ("torchrl_nsd.hooks",),
-          "TorchRL trainer hooks (each also usable as ``hook.step(batch)`` in a plain loop): NSD-RL's "
-          "detector, Page–Hinkley/ADWIN's, the per-iteration recorder and the RNG checkpoint."),
-    Group("adaptation", "Adaptation", ("torchrl_nsd.adaptation",),
-          "What happens when the detector arms and on an alarm (Section 5): the regime learning rate and "
-          "the optimizer reset, or shrink-and-perturb."),
-    Group("objectives", "Objectives", ("torchrl_nsd.objectives",),
-          "The G(PO)MDP policy-gradient loss with the average discounted reward baseline (Eq. 2, Section 6)."),
-    Group("engines", "Engines and collectors", ("torchrl_nsd.engines", "torchrl_nsd.collectors"),
-          "A plain TorchRL ``Trainer`` composed with the hooks (Table 3 defaults), many seeds as one batched "
-          "program, configurations sharing their training prefixes, and the whole-horizon collector."),
-    Group("experiments", "Experiments", (),
-          "The paper's experiments: Guess a Number (Tables 1–2), one detection run, the multi-seed sweep "
-          "(Table 4, Figure 1) and the detector benchmark.",
-          modules=("torchrl_nsd.experiments.single_run", "torchrl_nsd.experiments.guess_a_number",
-                   "torchrl_nsd.experiments.scenarios", "torchrl_nsd.experiments.sweep",
-                   "torchrl_nsd.experiments.reproduce", "torchrl_nsd.experiments.aggregate",
-                   "torchrl_nsd.experiments.benchmark", "torchrl_nsd.experiments.plotting",
-                   "torchrl_nsd.experiments.stats")),
-)
+_EXPERIMENTS = tuple(f"torchrl_nsd.experiments.{m}" for m in (
+    "single_run", "guess_a_number", "scenarios", "sweep", "reproduce", "aggregate", "benchmark", "plotting", "stats"))
+_TITLES = {"envs": "Envs and drift", "estimators": "Estimators", "detection": "Detection", "hooks": "Hooks",
+           "adaptation": "Adaptation", "objectives": "Objectives", "engines": "Engines and collectors"}
+GROUPS = tuple(Group(slug, title, (f"torchrl_nsd.{slug}",) + (("torchrl_nsd.collectors",) if slug == "engines" else ()))
+               for slug, title in _TITLES.items()) + (
+    Group("experiments", "Experiments", ("torchrl_nsd.experiments",), modules=_EXPERIMENTS),)
 
 
 def _directive(obj) -> str:
@@ -107,7 +84,9 @@ def api_pages() -> dict[str, str]:
     pages = {}
     for group in GROUPS:
         names = sorted(by_group[group.slug], key=str.lower)
-        text = [group.title, "=" * len(group.title), "", group.intro, ""]
+        text = [group.title, "=" * len(group.title), ""]
+        for package in group.packages:  # the concept, in the subpackage's own words
+            text += [f".. automodule:: {package}", ""]
         if names:
             text += _section("Exported from ``torchrl_nsd``", "torchrl_nsd", top, names)
         for package in group.packages:
