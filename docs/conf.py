@@ -23,6 +23,7 @@ import torchrl_nsd  # noqa: E402
 
 project = "torchrl_nsd"
 author = "torchrl_nsd contributors"
+copyright = author
 release = version = torchrl_nsd.__version__
 
 extensions = [

@@ -7,6 +7,7 @@ tutorial writes no file), with one thread per op and the inline backend's PNG fi
 from __future__ import annotations
 
 import os
+import re
 import sys
 import tempfile
 import time
@@ -14,6 +15,25 @@ from pathlib import Path
 
 import nbclient
 import nbformat
+
+
+# what importing torchrl/ray prints in a kernel without ipywidgets: noise, and it names local paths
+_IMPORT_NOISE = re.compile(r"^(.*TqdmWarning: IProgress not found.*|\s+from \.autonotebook import .*|.*Missing packages: \['ipywidgets'\].*)\n?",
+                           flags=re.M)
+
+
+def drop_import_noise(nb) -> None:
+    """Remove the import-time warnings above from ``nb``'s stderr outputs (other stderr stays)."""
+    for cell in nb.cells:
+        outputs = []
+        for out in cell.get("outputs", []):
+            if out.get("name") == "stderr":
+                out["text"] = _IMPORT_NOISE.sub("", out["text"])
+                if not out["text"].strip():
+                    continue
+            outputs.append(out)
+        if cell.cell_type == "code":
+            cell.outputs = outputs
 
 
 def execute(path: Path, timeout: int = 3600) -> float:
@@ -25,6 +45,7 @@ def execute(path: Path, timeout: int = 3600) -> float:
                                 resources={"metadata": {"path": scratch}}).execute()
     for cell in nb.cells:  # no per-run timestamps in the committed file
         cell.metadata.pop("execution", None)
+    drop_import_noise(nb)
     nbformat.write(nb, path)
     return time.perf_counter() - start
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -118,8 +119,6 @@ def _section(heading: str, prefix: str, module, names: list[str], automodule: bo
 
 def documented_names(pages: dict[str, str]) -> list[str]:
     """Every fully qualified name an ``auto*`` directive of ``pages`` documents (modules excluded)."""
-    import re
-
     return [m.group(2) for text in pages.values()
             for m in re.finditer(r"^\.\. auto(class|function|data|exception):: (\S+)$", text, flags=re.M)]
 
@@ -244,7 +243,28 @@ def drop_inherited_type_docs(app, what, name, obj, options, lines):
         lines.clear()
 
 
+_ABBREVIATION = re.compile(r"\b(Eqs?|Sec|Alg|Fig|vs|w\.p|e\.g|i\.e)\. ")
+_DOT = "\u2024"  # one dot leader: a period autosummary does not end a sentence at
+
+
+def _summary_keeping_abbreviations(extract_summary):
+    """autosummary's one-line summary ends at the first period: "Te of Eq." for "Te of Eq. 10, ...".
+
+    The paper's abbreviations (Eq., Sec., Alg., ...) are shielded while it looks for the sentence's end.
+    """
+    def extract(doc, document):
+        shielded = [_ABBREVIATION.sub(lambda m: m.group(1).replace(".", _DOT) + _DOT + " ", line) for line in doc]
+        return extract_summary(shielded, document).replace(_DOT, ".")
+
+    return extract
+
+
 def setup(app):
+    from sphinx.ext import autosummary
+
+    if not getattr(autosummary.extract_summary, "_nsd", False):
+        autosummary.extract_summary = _summary_keeping_abbreviations(autosummary.extract_summary)
+        autosummary.extract_summary._nsd = True
     app.connect("missing-reference", resolve_alias)
     app.connect("autodoc-process-docstring", drop_inherited_type_docs)
     return {"parallel_read_safe": True, "parallel_write_safe": True}
