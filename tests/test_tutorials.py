@@ -45,7 +45,7 @@ def test_committed_notebook_carries_its_full_run(path):
     """A code host and ``make docs`` show the committed outputs: every code cell ran, without error,
     top to bottom in one kernel, and the figures are there (``make notebooks`` writes them)."""
     nb = nbformat.read(path, as_version=4)
-    code = [cell for cell in nb.cells if cell.cell_type == "code"]
+    code = [cell for cell in nb.cells if cell.cell_type == "code" and cell.source.strip()]  # an empty cell gets no count
     counts = [cell.get("execution_count") for cell in code]
     assert counts == list(range(1, len(code) + 1)), f"{path.name}: run `make notebooks` (execution counts {counts})"
     outputs = [out for cell in code for out in cell.get("outputs", [])]
