@@ -46,8 +46,8 @@ def _directive(obj) -> str:
 
 def group_of(name: str, obj, packages: dict[str, list[str]]) -> Group:
     """The group of a top-level name: the first group whose subpackage exports it, else its defining module's."""
-    for group in GROUPS:
-        if any(name in packages[p] for p in group.packages):
+    for group in GROUPS:  # the same object, not only the same name (detection.Schedule is not envs.Schedule)
+        if any(name in packages[p] and getattr(importlib.import_module(p), name) is obj for p in group.packages):
             return group
     module = getattr(obj, "__module__", "") or ""
     for group in GROUPS:
