@@ -27,7 +27,7 @@ def test_seed_engine_perturbs_the_reward_a_drift_transform_names():
     shifted.drift = [DriftTransform(Step(onset=0, magnitude=-0.5), in_keys=["reward"])]
     a, b = plain.collect(), shifted.collect()
     assert torch.equal(a["observation"], b["observation"]) and torch.equal(a["action"], b["action"])
-    assert torch.equal(b["reward"], a["reward"] + torch.tensor(-0.5))
+    assert torch.equal(b["next", "reward"], a["next", "reward"] + torch.tensor(-0.5))
 
 
 def test_actuator_fault_changes_the_dynamics_from_its_onset_only():

@@ -284,7 +284,7 @@ class _OracleFixedReferenceObserver:
         self.reference_iterations: list[list[int]] = [[] for _ in range(n)]
 
     def _take(self, runner, batch: dict, j: int) -> None:
-        self.refs[j] = runner._payload(batch, batch["params"], j)
+        self.refs[j] = runner.payload(batch, j)
         self.reference_iterations[j].append(runner.iteration)
 
     def on_iteration(self, runner, batch: dict) -> None:
@@ -293,7 +293,7 @@ class _OracleFixedReferenceObserver:
         for j, sched in enumerate(self.schedules):
             if self.lag and i == self.activation - self.lag:
                 self._take(runner, batch, j)
-            rec = sched.begin_iteration(float(batch["returns"][j]))
+            rec = sched.begin_iteration(runner.states[j].returns[-1])
             if len(sched.detections) != self._alarms_seen[j]:
                 self._alarms_seen[j], self.refs[j] = len(sched.detections), None
             if rec["role"] == "store" and self.refs[j] is None:
@@ -303,8 +303,8 @@ class _OracleFixedReferenceObserver:
             records.append(rec)
         results = {}
         if testing:
-            res = runner._change_tests(batch, batch["params"], testing, refs=[self.refs[j] for j in testing],
-                                       generators=[self.generators[j] for j in testing])
+            res = runner.change_tests(batch, testing, refs=[self.refs[j] for j in testing],
+                                      generators=[self.generators[j] for j in testing])
             results = dict(zip(testing, res))
         for j, (sched, rec) in enumerate(zip(self.schedules, records)):
             if rec["role"] == "test" and j not in results:

@@ -27,16 +27,7 @@ def _policy_with(runner, j, params):
 
 
 def _seed_td(batch, j):
-    n, t = batch["reward"].shape[-2:]
-    return TensorDict(
-        {
-            "observation": batch["observation"][j],
-            "action": batch["action"][j],
-            "action_log_prob": batch["log_prob"][j],
-            "next": {"reward": batch["reward"][j].unsqueeze(-1), "done": batch["done"][j].unsqueeze(-1)},
-        },
-        batch_size=[n, t],
-    )
+    return batch[j].select("observation", "action", "action_log_prob", ("next", "reward"), ("next", "done")).detach()
 
 
 def test_initial_parameters_are_make_trainers():
@@ -64,8 +55,8 @@ def test_rollout_matches_gymnasium_pendulum():
             for t in range(cfg.horizon):
                 np.testing.assert_allclose(batch["observation"][j, i, t].numpy(), env._get_obs(), atol=1e-4)
                 _, reward, *_ = env.step(batch["action"][j, i, t].double().numpy())
-                assert float(batch["reward"][j, i, t]) == pytest.approx(reward, abs=1e-3, rel=1e-4)
-    assert bool(batch["mask"].all())  # Pendulum never terminates
+                assert float(batch["next", "reward"][j, i, t]) == pytest.approx(reward, abs=1e-3, rel=1e-4)
+    assert bool(batch["collector", "mask"].all())  # Pendulum never terminates
 
 
 @pytest.mark.parametrize("iteration, nu", [(0, 0.0), (1, 0.5), (3, 1.5), (9, 2.0)])
@@ -105,8 +96,7 @@ class _Recording(SeedBatchedRunner):
 
     def collect(self):
         batch = super().collect()
-        self.batches.append({k: (v.detach().clone() if torch.is_tensor(v) else {n: t.detach().clone() for n, t in v.items()})
-                             for k, v in batch.items() if k != "_log_prob_graph"})
+        self.batches.append({"batch": batch.detach().clone(), "params": dict(self.params.clone().items())})
         return batch
 
 
@@ -125,9 +115,9 @@ def test_change_tests_equal_one_test_change_test():
             i = rec["iteration"]
             new, old = runner.batches[i], runner.batches[i - k]
             ref = change_test(
-                runner.policies[j], _seed_td(new, j),
+                runner.policies[j], _seed_td(new["batch"], j),
                 TensorDict.from_module(_policy_with(runner, j, new["params"])).data,
-                _seed_td(old, j), TensorDict.from_module(_policy_with(runner, j, old["params"])).data,
+                _seed_td(old["batch"], j), TensorDict.from_module(_policy_with(runner, j, old["params"])).data,
                 estimator=runner.estimator, alpha=cfg.alpha, num_resamples=cfg.num_resamples, generator=gen,
             )
             assert rec["pvalue"] == pytest.approx(ref.pvalue, abs=1e-12)
@@ -220,7 +210,7 @@ def test_mountain_car_terminations_are_masked():
     cfg = NSDConfig(env="mountain_car", num_envs=4, horizon=300, iterations=1, progress_bar=False)
     runner = SeedBatchedRunner(cfg, seeds=[0])
     batch = runner.collect()
-    mask, done = batch["mask"], batch["done"]
+    mask, done = batch["collector", "mask"], batch["next", "done"].squeeze(-1)
     # the mask is True up to and including the first done of each row, False after it
     first = done.int().argmax(-1)
     t = torch.arange(cfg.horizon)

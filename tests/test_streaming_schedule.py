@@ -47,7 +47,7 @@ class _OldStreamingObserver:
             return
         if self.scale is None:
             self.scale = self._last_scale if self._last_scale is not None else batch_noise_scale(batch)[:n]
-        returns = batch["returns"].tolist()
+        returns = [state.returns[-1] for state in runner.states]
         for j in range(n):
             if i < self.resume[j]:
                 continue

@@ -55,6 +55,7 @@ from tensordict import TensorDict
 from tensordict.nn import AddStateIndependentNormalScale
 from torch import nn
 from torch.func import functional_call, vmap
+from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType
 from torchrl.modules import MLP, IndependentNormal
 
@@ -159,6 +160,60 @@ def _activation(cfg: NSDConfig) -> float:
     return cfg.activation if isinstance(cfg.activation, int) else 0
 
 
+@dataclasses.dataclass(eq=False)
+class SeedState:
+    """Everything one seed of a :class:`SeedBatchedRunner` owns: what it learns with, its random
+    streams, its detection and the mean returns it has collected.
+
+    Attributes:
+        config: the runner's :class:`~torchrl_nsd.NSDConfig` with this seed.
+        env: the seed's env (:func:`~torchrl_nsd.make_env`); its generator draws the initial states.
+        policy: the seed's actor (:func:`~torchrl_nsd.make_policy`).
+        net: the ``nn.Module`` inside ``policy`` mapping the observation to ``(loc, scale)``
+            (its parameters are the policy's).
+        optimizer: the seed's :class:`torch.optim.Adam`.
+        noise: the generator of the seed's action noise (on the CPU).
+        returns: the mean return of every batch collected so far (line 4 of Algorithm 1).
+        schedule: Algorithm 1's :class:`~torchrl_nsd.detection.NSDSchedule` (it holds the stored
+            batches); ``None`` for the G(PO)MDP baseline.
+        adaptation: what the schedule's alarms and arming call
+            (:class:`~torchrl_nsd.adaptation.OptimizerReset`, or an arm's own); ``None`` without
+            detection.
+        bootstrap: the generator of the seed's change-test bootstrap; ``None`` without detection.
+        lr_scheduler: the baseline's learning-rate schedule (``baseline_regime_lr``), else ``None``.
+    """
+
+    config: NSDConfig
+    env: EnvBase
+    policy: nn.Module
+    net: nn.Module
+    optimizer: torch.optim.Optimizer
+    noise: torch.Generator
+    returns: list[float] = dataclasses.field(default_factory=list)
+    schedule: NSDSchedule | None = None
+    adaptation: OptimizerReset | None = None
+    bootstrap: torch.Generator | None = None
+    lr_scheduler: torch.optim.lr_scheduler.LRScheduler | None = None
+
+    def build_detection(self, iteration: int) -> None:
+        """The schedule, adaptation and bootstrap stream (NSD-RL) or learning-rate schedule
+        (the baseline) of :attr:`config`, as of ``iteration`` (a run that has not armed yet)."""
+        c, opt = self.config, self.optimizer
+        self.schedule = self.adaptation = self.bootstrap = self.lr_scheduler = None
+        if c.detector:
+            self.adaptation = OptimizerReset(opt, regime_lr=c.regime_lr, params=self.policy.parameters())
+            self.schedule = NSDSchedule(**schedule_kwargs(c), on_arm=[self.adaptation.on_arm],
+                                        on_alarm=[self.adaptation.on_alarm])
+            self.schedule.iteration = iteration
+            self.bootstrap = torch.Generator().manual_seed(int(c.seed))
+        elif c.baseline_regime_lr:
+            self.lr_scheduler = baseline_lr_scheduler(opt, c)
+            with warnings.catch_warnings():  # torch warns of a step before the first optimizer step
+                warnings.simplefilter("ignore", UserWarning)
+                for _ in range(iteration):  # one step per update already made (factor 1 before ī)
+                    self.lr_scheduler.step()
+
+
 class SeedBatchedRunner:
     """Train the seeds ``seeds`` of ``cfg`` (``cfg.seed`` is ignored) as one batched program.
 
@@ -170,12 +225,14 @@ class SeedBatchedRunner:
             without changing it: each may define ``bind(runner)``, called once at the end of
             construction, and must define ``on_iteration(runner, batch)``, called at every
             iteration after the batch is collected and NSD-RL's schedules have handled it
-            (``runner.schedules[j].history[-1]`` is seed ``j``'s record of this iteration),
-            before the G(PO)MDP update; ``runner.iteration`` is the batch's iteration. The
-            ``batch`` is :meth:`collect`'s dict (rows ``runner.num_seeds`` and beyond are
-            the shadow copy of a lone seed). An observer that only reads leaves every
-            number of the run bitwise unchanged (it must not draw from the runner's
-            generators); the benchmark's detectors
+            (``runner.states[j].schedule.history[-1]`` is seed ``j``'s record of this
+            iteration, ``runner.states[j].returns[-1]`` its mean return), before the G(PO)MDP
+            update; ``runner.iteration`` is the batch's iteration and :attr:`params` its
+            parameters. The ``batch`` is :meth:`collect`'s, detached (rows
+            ``runner.num_seeds`` and beyond are the shadow copy of a lone seed);
+            :meth:`payload` and :meth:`change_tests` run NSD-RL's test on it. An observer that
+            only reads leaves every number of the run bitwise unchanged (it must not draw from
+            the runner's generators); the benchmark's detectors
             (:mod:`torchrl_nsd.experiments.benchmark`) are observers.
         device: where the seeds' parameters, batches, rollout, G(PO)MDP step and change tests
             run (default: the CPU; ``"cuda"`` where one is available). Every random stream
@@ -183,6 +240,12 @@ class SeedBatchedRunner:
             action noise, the bootstrap), its draws moved to ``device``: a seed draws the same
             numbers on every device, and its results differ from the CPU's only by the
             device's roundings.
+
+    Attributes:
+        states: one :class:`SeedState` per seed (and the shadow copy of a lone seed).
+        params: every seed's policy parameters when the last batch was collected, stacked
+            (``[S]``, detached): what :meth:`payload` stores and :meth:`change_tests` compares.
+        iteration: the iteration of the next batch.
 
     Raises:
         ValueError: no seeds, duplicate seeds, a checkpoint path or extra hooks (the
@@ -208,38 +271,33 @@ class SeedBatchedRunner:
             seeds = seeds * 2
         self.cfg, self.seeds, self.progress = cfg, seeds, bool(progress)
         self.device = check_device(device)
-        self.configs = [dataclasses.replace(cfg, seed=s, progress_bar=False) for s in seeds]
-        self.envs, self.policies, self.optimizers, self.noise = [], [], [], []
+        self.states: list[SeedState] = []
         with torch.random.fork_rng(devices=[]):  # the caller's global RNG is left as it was
-            for c in self.configs:  # the construction order of make_nsd_trainer, seed by seed
+            for s in seeds:  # the construction order of make_nsd_trainer, seed by seed
+                c = dataclasses.replace(cfg, seed=s, progress_bar=False)
                 torch.manual_seed(c.seed)
                 env = make_env(c)
                 # initialised on the CPU from the seed's stream, then moved: a seed starts from the
                 # same parameters on every device
                 policy = make_policy(env, c.hidden, c.init_scale).to(self.device)
-                self.envs.append(env)
-                self.policies.append(policy)
                 # foreach: the per-tensor update of the default CPU path (the same numbers,
                 # checked bitwise) with the seed's tensors in one call per operation
-                self.optimizers.append(torch.optim.Adam(policy.parameters(), lr=c.lr, betas=tuple(c.betas),
-                                                        foreach=True))
+                opt = torch.optim.Adam(policy.parameters(), lr=c.lr, betas=tuple(c.betas), foreach=True)
                 g = torch.Generator()  # on the CPU, whatever the device: the same streams everywhere
                 g.set_state(torch.get_rng_state())  # the action noise continues the seed's stream
-                self.noise.append(g)
-        self.base, drifts = split_env(self.envs[0])
+                # the policy as plain-tensor calls, as the TensorRolloutCollector runs it: one
+                # nn.Module mapping the observation to (loc, scale) of a Gaussian
+                plan = _PolicyPlan(policy, ExplorationType.RANDOM)
+                if not plan.lean or len(plan.steps) != 1 or plan.steps[0][1] != ["observation"] or (
+                    plan.steps[0][2] != [plan.loc_key, plan.scale_key]
+                ):
+                    raise ValueError("SeedBatchedRunner supports Gaussian (IndependentNormal) policies of one "
+                                     "module observation -> (loc, scale) only")
+                self.states.append(SeedState(c, env, policy, plan.steps[0][0], opt, g))
+        self.base, drifts = split_env(self.states[0].env)
         self._terminates_early = TASKS[cfg.env].terminates_early
         self.drift = drifts  # every seed's drift follows the same iteration clock
-        # the policy as plain-tensor calls, as the TensorRolloutCollector runs it: one nn.Module
-        # mapping the observation to (loc, scale) of a Gaussian
-        plans = [_PolicyPlan(p, ExplorationType.RANDOM) for p in self.policies]
-        plan = plans[0]
-        if not plan.lean or len(plan.steps) != 1 or plan.steps[0][1] != ["observation"] or (
-            plan.steps[0][2] != [plan.loc_key, plan.scale_key]
-        ):
-            raise ValueError("SeedBatchedRunner supports Gaussian (IndependentNormal) policies of one module "
-                             "observation -> (loc, scale) only")
-        self._nets = [pl.steps[0][0] for pl in plans]  # each seed's nn.Module (its parameters)
-        self.net = self._nets[0]  # the architecture (nn.Sequential(MLP, AddStateIndependentNormalScale))
+        self.net = self.states[0].net  # the architecture (nn.Sequential(MLP, AddStateIndependentNormalScale))
         self._state_independent_scale = (
             isinstance(self.net, nn.Sequential) and len(self.net) == 2
             and type(self.net[1]) is AddStateIndependentNormalScale
@@ -247,36 +305,19 @@ class SeedBatchedRunner:
         # Algorithm 1 per seed: the schedule (it holds the stored batches), the adaptation of
         # this seed's Adam and the seed's bootstrap stream, as NonStationarityDetector has them
         self.estimator = PerDecisionISEstimator()
-        self.returns: list[list[float]] = [[] for _ in seeds]
         self.iteration = 0
-        self._build_detection()
+        self.params: TensorDict | None = None
+        for state in self.states:
+            state.build_detection(self.iteration)
         self.observers = []
         self._bind(observers)
 
-    def _build_detection(self) -> None:
-        """Each seed's schedule, adaptation and bootstrap stream (or baseline learning-rate
-        schedule), as of :attr:`iteration` (the detection of a run that has not armed yet)."""
-        self.schedules: list[NSDSchedule | None] = []
-        self.adaptations: list[OptimizerReset | None] = []
-        self.generators: list[torch.Generator | None] = []
-        self.lr_schedulers: list = []
-        for c, policy, opt in zip(self.configs, self.policies, self.optimizers):
-            sched = adapt = gen = lr_sched = None
-            if c.detector:
-                adapt = OptimizerReset(opt, regime_lr=c.regime_lr, params=policy.parameters())
-                sched = NSDSchedule(**schedule_kwargs(c), on_arm=[adapt.on_arm], on_alarm=[adapt.on_alarm])
-                sched.iteration = self.iteration
-                gen = torch.Generator().manual_seed(int(c.seed))
-            elif c.baseline_regime_lr:
-                lr_sched = baseline_lr_scheduler(opt, c)
-                with warnings.catch_warnings():  # torch warns of a step before the first optimizer step
-                    warnings.simplefilter("ignore", UserWarning)
-                    for _ in range(self.iteration):  # one step per update already made (factor 1 before ī)
-                        lr_sched.step()
-            self.schedules.append(sched)
-            self.adaptations.append(adapt)
-            self.generators.append(gen)
-            self.lr_schedulers.append(lr_sched)
+    # the seeds' states as parallel read-only views (one entry per seed, the shadow copy included)
+    schedules = property(lambda self: tuple(s.schedule for s in self.states), doc="Each seed's schedule.")
+    adaptations = property(lambda self: tuple(s.adaptation for s in self.states), doc="Each seed's adaptation.")
+    policies = property(lambda self: tuple(s.policy for s in self.states), doc="Each seed's actor.")
+    optimizers = property(lambda self: tuple(s.optimizer for s in self.states), doc="Each seed's Adam.")
+    returns = property(lambda self: tuple(s.returns for s in self.states), doc="Each seed's mean returns.")
 
     def _bind(self, observers: Sequence) -> None:
         for obs in observers:
@@ -344,47 +385,50 @@ class SeedBatchedRunner:
         finally:
             self.observers = own
         child.cfg = cfg
-        child.configs = [dataclasses.replace(cfg, seed=s, progress_bar=False) for s in child.seeds]
+        for state in child.states:
+            state.config = dataclasses.replace(cfg, seed=state.config.seed, progress_bar=False)
+            if rebuild:
+                state.build_detection(child.iteration)
         for transform in child.drift:
             transform.schedule = drift_schedule(cfg)
-        if rebuild:
-            child._build_detection()
         child._bind(observers)
         return child
 
+
     # ------------------------------------------------------------------ policy
-    def _stacked_params(self, seeds_idx: Sequence[int] | None = None) -> dict:
-        idx = range(len(self.seeds)) if seeds_idx is None else seeds_idx
-        named = [dict(self._nets[j].named_parameters()) for j in idx]
+    def _stacked_params(self) -> dict:
+        named = [dict(state.net.named_parameters()) for state in self.states]
         return {k: torch.stack([p[k] for p in named]) for k in named[0]}
 
-    def _dist_params(self, params: dict, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _dist_params(self, params, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(loc, scale)`` of every seed's policy on its observations ``[S, ..., obs_dim]``."""
+        params = dict(params.items())  # a TensorDict's parameters (:attr:`params`) as the plain dict
         if self._state_independent_scale:  # the MLP on the states, the scale once per seed
             loc = _stacked_forward(self.net[0], params, obs, "0.")
             return loc, self._scale(params, loc.shape)
         return _stacked_forward(self.net, params, obs)
 
-    def _scale(self, params: dict, shape: torch.Size) -> torch.Tensor:
+    def _scale(self, params, shape: torch.Size) -> torch.Tensor:
         """The state-independent scale of every seed, expanded to ``shape`` (``[S, ..., d]``)."""
         probe = torch.zeros((shape[0], 1, shape[-1]), dtype=next(self.net[1].parameters()).dtype, device=self.device)
         scale = _stacked_forward(self.net[1], params, probe, "1.")[1]  # [S, 1, d]
         return scale.reshape(shape[0], *(1,) * (len(shape) - 2), shape[-1]).expand(shape)
 
     # ----------------------------------------------------------------- rollout
-    def _rollout(self, params: dict) -> dict:
-        """One ``[S, N, T]`` batch; ``loc`` keeps its graph to ``params`` for the G(PO)MDP step."""
+    def _rollout(self, params: dict) -> TensorDict:
+        """One ``[S, N, T]`` batch; ``loc`` and ``scale`` keep their graph to ``params`` for the G(PO)MDP step."""
         cfg, base = self.cfg, self.base
         for t in self.drift:
             t.set_clock(self.iteration)
         drift = BatchDrift(self.drift)
         n, horizon = cfg.num_envs, cfg.horizon
         # the random draws on the CPU (each seed's own generators), moved to the device
-        state = torch.stack([env.base_env.initial_state(n) for env in self.envs]).to(self.device)  # [S, N, d]
+        envs = [state.env for state in self.states]
+        state = torch.stack([env.base_env.initial_state(n) for env in envs]).to(self.device)  # [S, N, d]
         carrier = drift.perturb({"observation": base.observation(state), "state": state})
-        act_dim = self.envs[0].full_action_spec[self.envs[0].action_key].shape[-1]
-        eps = torch.stack([torch.randn((n, horizon, act_dim), generator=g, device=g.device)
-                           for g in self.noise]).to(self.device)
+        act_dim = envs[0].full_action_spec[envs[0].action_key].shape[-1]
+        eps = torch.stack([torch.randn((n, horizon, act_dim), generator=s.noise, device=s.noise.device)
+                           for s in self.states]).to(self.device)
         if self._state_independent_scale:
             # the scale is the same in every state: it and the action noise eps * scale are
             # computed once per batch (elementwise, the numbers of a product per step), the
@@ -428,35 +472,30 @@ class SeedBatchedRunner:
                 pad = torch.zeros((*value.shape[:2], horizon - run, *value.shape[3:]), dtype=value.dtype,
                                   device=value.device)
                 batch[key] = torch.cat((value, pad.fill_(True) if key == "done" else pad), 2)  # [S, N, T, ...]
-        batch["reward"] = batch["reward"].squeeze(-1)
-        done = batch.pop("done").squeeze(-1)
-        done[..., -1] = True  # truncated at the horizon
-        batch["done"] = done
-        batch["mask"] = first_episode_mask(done)  # steps after a termination are padding
-        batch["scale"] = values["scale"].unsqueeze(2).expand_as(batch["loc"])
-        return batch
+        done = batch["done"]  # [S, N, T, 1]
+        done[:, :, -1] = True  # truncated at the horizon
+        loc = batch["loc"]
+        return TensorDict(
+            {
+                "observation": batch["observation"], "action": batch["action"], "loc": loc,
+                "scale": values["scale"].unsqueeze(2).expand_as(loc),
+                "next": {"reward": batch["reward"], "done": done},
+                "collector": {"mask": first_episode_mask(done.squeeze(-1))},  # steps after a termination are padding
+            },
+            batch_size=loc.shape[:3], device=self.device,
+        )
 
     # -------------------------------------------------------------- detection
-    def _as_tensordict(self, b: dict, seeds_idx: list[int]) -> TensorDict:
-        est = self.estimator
-        q, (n, horizon) = len(seeds_idx), b["reward"].shape[-2:]
-        idx = torch.as_tensor(seeds_idx, device=self.device)
-        td = TensorDict(batch_size=[q, n, horizon], device=self.device)
-        td.set("action", b["action"][idx])
-        td.set(est.behaviour_log_prob_key, b["log_prob"][idx])
-        td.set(est.reward_key, b["reward"][idx].unsqueeze(-1))
-        td.set(est.done_key, b["done"][idx].unsqueeze(-1))
-        return td
-
-    def _detect(self, batch: dict, params: dict, returns: Sequence[float]) -> None:
+    def _detect(self, batch: TensorDict) -> None:
         records, testing = {}, []
-        for j, sched in enumerate(self.schedules):
+        for j, state in enumerate(self.states):
+            sched = state.schedule
             if sched is None:
                 continue
-            records[j] = sched.begin_iteration(returns[j])
+            records[j] = sched.begin_iteration(state.returns[-1])
             role = records[j]["role"]
             if role == "store":  # line 6: the schedule keeps seed j's batch and parameters
-                sched.store(self._payload(batch, params, j))
+                sched.store(self.payload(batch, j))
             elif role == "test":
                 testing.append(j)
         results = {}
@@ -466,87 +505,110 @@ class SeedBatchedRunner:
         size = _TEST_CHUNK if self.device.type == "cpu" else max(1, len(testing))
         for start in range(0, len(testing), size):
             chunk = testing[start : start + size]
-            results.update(zip(chunk, self._change_tests(batch, params, chunk)))
+            results.update(zip(chunk, self.change_tests(batch, chunk)))
         for j, record in records.items():
-            self.schedules[j].end_iteration(record, results.get(j))
+            self.states[j].schedule.end_iteration(record, results.get(j))
 
-    @staticmethod
-    def _payload(batch: dict, params: dict, j: int) -> tuple[dict, dict]:
-        """Seed ``j``'s batch and parameters as a test reference (what line 6 stores)."""
-        return (
-            {k: batch[k][j : j + 1] for k in ("observation", "action", "log_prob", "reward", "done", "loc", "scale")},
-            {k: v[j : j + 1].detach().clone() for k, v in params.items()},
-        )
+    def payload(self, batch: TensorDict, j: int) -> tuple[TensorDict, TensorDict]:
+        """Seed ``j``'s part of this iteration's (detached) ``batch`` and its parameters :attr:`params`:
+        the test reference line 6 of Algorithm 1 stores, as :meth:`change_tests` reads it.
 
-    def _change_tests(self, batch: dict, params: dict, testing: list[int], refs: list | None = None,
-                      generators: list | None = None) -> list:
-        """Te (Eq. 10) of each seed in ``testing`` between its batch and its stored D_{i−k}.
-
-        ``refs`` (one ``(batch, params)`` per testing seed, as :meth:`_detect` stores them) and
-        ``generators`` replace the schedules' references and the seeds' bootstrap streams
-        (an observer's own test, e.g. against a fixed reference batch).
+        Returns:
+            ``(rows, params)``: ``batch[j : j + 1]`` (``[1, N, T]``) and a copy of
+            ``params[j : j + 1]`` (``[1]``).
         """
+        return batch[j : j + 1], self.params[j : j + 1].clone()
+
+    def change_tests(self, batch: TensorDict, testing: Sequence[int], refs: Sequence | None = None,
+                     generators: Sequence[torch.Generator] | None = None) -> list:
+        """Te (Eq. 10) of each seed of ``testing`` between its rows of this iteration's ``batch``
+        (collected with :attr:`params`) and a stored batch D_{i−k}, in one batched call of
+        :func:`~torchrl_nsd.detection.change_test_from_distributions`.
+
+        Args:
+            batch: this iteration's batch, detached (what observers receive).
+            testing: the seeds' rows to test.
+            refs: one :meth:`payload` per testing seed (default: each seed's schedule's
+                :meth:`~torchrl_nsd.detection.NSDSchedule.reference`).
+            generators: one bootstrap generator per testing seed (default: the seeds'
+                :attr:`SeedState.bootstrap`; an observer's own test passes its own, e.g. against a
+                fixed reference batch).
+
+        Returns:
+            One result per testing seed, in order (``pvalue``, ``reject``, ``statistic``, ...).
+        """
+        testing = list(testing)
         if refs is None:
-            refs = [self.schedules[j].reference() for j in testing]
-        old = {k: torch.cat([r[0][k] for r in refs]) for k in refs[0][0]}
-        old_params = {k: torch.cat([r[1][k] for r in refs]) for k in refs[0][1]}
+            refs = [self.states[j].schedule.reference() for j in testing]
+        if generators is None:
+            generators = [self.states[j].bootstrap for j in testing]
+        old = torch.cat([r[0] for r in refs])
+        old_params = torch.cat([r[1] for r in refs])
         idx = torch.as_tensor(testing, device=self.device)
-        new_params = {k: v[idx].detach() for k, v in params.items()}
+        new, new_params = batch[idx], self.params[idx]
         with torch.no_grad():
-            on_new = ((batch["loc"][idx], batch["scale"][idx]), self._dist_params(old_params, batch["observation"][idx]))
+            on_new = ((new["loc"], new["scale"]), self._dist_params(old_params, new["observation"]))
             on_old = (self._dist_params(new_params, old["observation"]), (old["loc"], old["scale"]))
-        cfg = self.cfg
+        cfg, est = self.cfg, self.estimator
+        keys = ["action", est.behaviour_log_prob_key, est.reward_key, est.done_key]
         res = change_test_from_distributions(
-            "gaussian", on_new, on_old, self._as_tensordict(batch, testing),
-            self._as_tensordict(old, list(range(len(testing)))), estimator=self.estimator,
-            alpha=cfg.alpha, num_resamples=cfg.num_resamples,
-            generator=[self.generators[j] for j in testing] if generators is None else generators,
+            "gaussian", on_new, on_old, new.select(*keys), old.select(*keys), estimator=est,
+            alpha=cfg.alpha, num_resamples=cfg.num_resamples, generator=list(generators),
         )
         return [res[q] for q in range(len(testing))]
 
     # --------------------------------------------------------------- training
-    def collect(self) -> dict:
+    def collect(self) -> TensorDict:
         """Collect one ``[S, N, T]`` batch with the current parameters (line 4 of Algorithm 1).
 
-        Returns a dict of tensors: ``observation``, ``action``, ``reward``, ``done``, ``mask``
-        (first episode), ``loc``/``scale``/``log_prob`` (detached), the per-seed mean
-        ``returns`` and, for :meth:`backward`, ``params`` and the ``log_prob`` graph.
+        Sets :attr:`params` to the parameters it is collected with, and every seed's mean
+        return (appended to :attr:`SeedState.returns`).
+
+        Returns:
+            A TensorDict of batch size ``[S, N, T]`` in TorchRL's layout: ``"observation"``,
+            ``"action"``, the policy's ``"loc"`` / ``"scale"`` and ``"action_log_prob"``
+            (``log π_θ(a|s)``), ``("next", "reward")`` and ``("next", "done")`` (``[S, N, T, 1]``),
+            ``("collector", "mask")`` (the first episode). ``loc``, ``scale`` and
+            ``action_log_prob`` keep their graph to the parameters (what :meth:`backward`
+            differentiates); ``batch.detach()`` is the data.
         """
         params = self._stacked_params()
         batch = self._rollout(params)
-        loc, scale, mask, reward = batch["loc"], batch["scale"], batch["mask"], batch["reward"]
-        log_prob = IndependentNormal(loc, scale).log_prob(batch["action"])  # [S, N, T], with graph
-        batch.update(params=params, log_prob=log_prob.detach(), loc=loc.detach(), scale=scale.detach())
-        batch["_log_prob_graph"] = log_prob
-        batch["returns"] = mean_return(reward, mask)  # [S]
+        batch.set(self.estimator.behaviour_log_prob_key,  # [S, N, T], with graph
+                  IndependentNormal(batch["loc"], batch["scale"]).log_prob(batch["action"]))
+        self.params = TensorDict({k: v.detach() for k, v in params.items()}, batch_size=[len(self.states)],
+                                 device=self.device)
+        returns = mean_return(batch["next", "reward"].squeeze(-1), batch["collector", "mask"]).tolist()  # one read
+        for state, r in zip(self.states, returns):
+            state.returns.append(r)
         return batch
 
-    def backward(self, batch: dict) -> None:
+    def backward(self, batch: TensorDict) -> None:
         """Every seed's G(PO)MDP gradient (Eq. 2, average discounted reward baseline) in ``.grad``.
 
-        The loss of seed ``s`` is ``GPOMDPLoss``'s: ``-(1/N) Σ_j Σ_t w_{j,t} log π(a_{j,t}|s_{j,t})``;
-        the seeds' losses are summed (they share no parameter).
+        The loss of seed ``s`` is ``GPOMDPLoss``'s: ``-(1/N) Σ_j Σ_t w_{j,t} log π(a_{j,t}|s_{j,t})``,
+        differentiated through :meth:`collect`'s ``action_log_prob``; the seeds' losses are summed
+        (they share no parameter).
         """
-        per_traj = gpomdp_surrogate(batch["_log_prob_graph"], batch["reward"], batch["mask"], self.cfg.gamma)
-        for opt in self.optimizers:
-            opt.zero_grad(set_to_none=True)
+        per_traj = gpomdp_surrogate(batch[self.estimator.behaviour_log_prob_key], batch["next", "reward"].squeeze(-1),
+                                    batch["collector", "mask"], self.cfg.gamma)
+        for state in self.states:
+            state.optimizer.zero_grad(set_to_none=True)
         per_traj.mean(-1).sum().backward()
 
     def step(self) -> None:
         """One learning iteration of every seed: collect, detect, observe, update (Algorithm 1)."""
         batch = self.collect()
-        returns = batch["returns"].tolist()  # one read of the device
-        for j, r in enumerate(returns):
-            self.returns[j].append(r)
-        self._detect(batch, batch["params"], returns)  # may reset a seed's Adam, set its lr
+        data = batch.detach()
+        self._detect(data)  # may reset a seed's Adam, set its lr
         for obs in self.observers:  # after detection, before the update (see __init__)
-            obs.on_iteration(self, batch)
+            obs.on_iteration(self, data)
         self.backward(batch)  # line 21
-        for opt in self.optimizers:
-            opt.step()
-        for lr_sched in self.lr_schedulers:
-            if lr_sched is not None:
-                lr_sched.step()
+        for state in self.states:
+            state.optimizer.step()
+        for state in self.states:
+            if state.lr_scheduler is not None:
+                state.lr_scheduler.step()
         self.iteration += 1
 
     def run(self) -> list:
@@ -561,6 +623,6 @@ class SeedBatchedRunner:
             self.step()
         seconds = (time.perf_counter() - start) / self.num_seeds  # each seed's share
         return [
-            RunResult.of(c, self.returns[j], sched.detections if sched is not None else [], seconds)
-            for j, (c, sched) in enumerate(zip(self.configs, self.schedules))
+            RunResult.of(s.config, s.returns, s.schedule.detections if s.schedule is not None else [], seconds)
+            for s in self.states
         ][: self.num_seeds]

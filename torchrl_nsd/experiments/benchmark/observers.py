@@ -52,22 +52,24 @@ BOOTSTRAP_SEED_OFFSET = 1 << 32
 (its own stream: the runner's generators are never drawn from, so training is unchanged)."""
 
 
-def batch_rows(batch: dict, j: int) -> TensorDict:
-    """Seed ``j``'s ``[N, T]`` trajectories of a runner batch in the layout of :func:`returns_change_test`."""
+def batch_rows(batch: TensorDict, j: int) -> TensorDict:
+    """Seed ``j``'s ``[N, T]`` trajectories of a runner batch in the layout of :func:`returns_change_test`
+    (rewards and dones ``[N, T]``, the mask)."""
     return TensorDict(
-        {"next": {"reward": batch["reward"][j], "done": batch["done"][j]}, "collector": {"mask": batch["mask"][j]}},
-        batch_size=batch["reward"].shape[1:],
+        {"next": {"reward": batch["next", "reward"][j].squeeze(-1), "done": batch["next", "done"][j].squeeze(-1)},
+         "collector": {"mask": batch["collector", "mask"][j]}},
+        batch_size=batch.batch_size[1:],
     )
 
 
-def batch_noise_scale(batch: dict) -> torch.Tensor:
+def batch_noise_scale(batch: TensorDict) -> torch.Tensor:
     """Per seed, the standard error of the batch's mean return: ``sd(returns over N) / sqrt(N)``.
 
     At the regime learning rate consecutive batches are i.i.d. draws of one policy, so this is
     the standard deviation of the per-iteration mean-return stream: the "measured scale" of
     the noise model the streaming detectors are calibrated on.
     """
-    per_traj = trajectory_returns(batch["reward"].to(torch.float64), batch["mask"])  # [S, N]
+    per_traj = trajectory_returns(batch["next", "reward"].squeeze(-1).to(torch.float64), batch["collector", "mask"])  # [S, N]
     return per_traj.std(-1) / math.sqrt(per_traj.shape[-1])
 
 
@@ -105,10 +107,10 @@ class ReturnsTestObserver:
         self.schedules = observer_schedules(runner)
         self.generators = [torch.Generator().manual_seed(s + BOOTSTRAP_SEED_OFFSET) for s in runner.seeds[: runner.num_seeds]]
 
-    def on_iteration(self, runner, batch: dict) -> None:
+    def on_iteration(self, runner, batch: TensorDict) -> None:
         records, testing = [], []
         for j, sched in enumerate(self.schedules):
-            rec = sched.begin_iteration(float(batch["returns"][j]))
+            rec = sched.begin_iteration(runner.states[j].returns[-1])
             if rec["role"] == "store":
                 sched.store(batch_rows(batch, j).clone())
             elif rec["role"] == "test":
@@ -166,10 +168,10 @@ class StreamingObserver:
         """Per seed, the values fed to its detectors."""
         return [[r["value"] for r in s.history if r["value"] is not None] for s in self.schedules]
 
-    def on_iteration(self, runner, batch: dict) -> None:
-        returns, scales = batch["returns"].tolist(), batch_noise_scale(batch).tolist()
+    def on_iteration(self, runner, batch: TensorDict) -> None:
+        scales = batch_noise_scale(batch).tolist()
         for j, sched in enumerate(self.schedules):
-            sched.update(returns[j], noise_scale=scales[j])
+            sched.update(runner.states[j].returns[-1], noise_scale=scales[j])
 
     def alarms(self) -> list[list[int]]:
         """Per seed, the alarm iterations."""
@@ -187,7 +189,7 @@ class NoAdaptation:
                 raise ValueError("the adaptation arms need NSDConfig(detector=True)")
             sched.on_alarm = []
 
-    def on_iteration(self, runner, batch: dict) -> None:
+    def on_iteration(self, runner, batch: TensorDict) -> None:
         pass
 
 
@@ -216,7 +218,7 @@ class OracleReset:
         self.activation = cfg.activation
         self.rearm = {c + cfg.rearm_after for c in self.onsets} - set(self.onsets)
 
-    def on_iteration(self, runner, batch: dict) -> None:
+    def on_iteration(self, runner, batch: TensorDict) -> None:
         i = runner.iteration
         for adapt in runner.adaptations:
             if i in self.onsets:
@@ -244,14 +246,14 @@ class ShrinkPerturbArm:
 
     def bind(self, runner) -> None:
         NoAdaptation().bind(runner)
-        for j, sched in enumerate(runner.schedules):
-            adapt = ShrinkAndPerturb(runner.optimizers[j], shrink=self.shrink, noise=self.noise,
-                                     params=runner.policies[j].parameters(), regime_lr=runner.cfg.regime_lr,
-                                     seed=runner.seeds[j] + SHRINK_PERTURB_SEED_OFFSET)
-            sched.on_arm, sched.on_alarm = [adapt.on_arm], [adapt.on_alarm]
-            runner.adaptations[j] = adapt
+        for state in runner.states:
+            adapt = ShrinkAndPerturb(state.optimizer, shrink=self.shrink, noise=self.noise,
+                                     params=state.policy.parameters(), regime_lr=runner.cfg.regime_lr,
+                                     seed=state.config.seed + SHRINK_PERTURB_SEED_OFFSET)
+            state.schedule.on_arm, state.schedule.on_alarm = [adapt.on_arm], [adapt.on_alarm]
+            state.adaptation = adapt
 
-    def on_iteration(self, runner, batch: dict) -> None:
+    def on_iteration(self, runner, batch: TensorDict) -> None:
         pass
 
 
@@ -272,5 +274,5 @@ class EnvParameterSchedule:
     def bind(self, runner) -> None:
         self.drift.set_clock(runner.base, runner.iteration)
 
-    def on_iteration(self, runner, batch: dict) -> None:
+    def on_iteration(self, runner, batch: TensorDict) -> None:
         self.drift.set_clock(runner.base, runner.iteration + 1)

@@ -5,7 +5,7 @@ NSD-RL compares ``D_i`` with ``D_{i−k}``: a step that happens before its first
 (``docs/benchmark``: missed in every run). :class:`FixedReferenceObserver` keeps **one**
 reference batch and its parameters θ_ref per arming and tests each test-iteration batch ``D_i``
 against it with NSD-RL's own test (π_μ between θ_i and θ_ref, PDIS, bootstrap:
-:meth:`~torchrl_nsd.engines.SeedBatchedRunner._change_tests`), under NSD-RL's schedule (same k,
+:meth:`~torchrl_nsd.engines.SeedBatchedRunner.change_tests`), under NSD-RL's schedule (same k,
 K, α, ī, re-arming, windowed CUSUM over the test iterations).
 
 Which batch is the reference: at the first arming, the batch of ī − 1 (the last one collected
@@ -35,6 +35,7 @@ Examples:
 from __future__ import annotations
 
 import torch
+from tensordict import TensorDict
 
 from ..._validation import check_positive_int
 from ...detection.schedule import NSDSchedule
@@ -81,20 +82,20 @@ class FixedReferenceObserver:
         self.generators = [torch.Generator().manual_seed(s + FIXED_REFERENCE_SEED_OFFSET) for s in runner.seeds[:n]]
         self.reference_iterations: list[list[int]] = [[] for _ in range(n)]
 
-    def on_iteration(self, runner, batch: dict) -> None:
+    def on_iteration(self, runner, batch: TensorDict) -> None:
         records, testing = [], []
         for j, sched in enumerate(self.schedules):
-            rec = sched.begin_iteration(float(batch["returns"][j]))
+            rec = sched.begin_iteration(runner.states[j].returns[-1])
             if rec["role"] == "store":  # a batch that becomes the reference
-                sched.store(runner._payload(batch, batch["params"], j))
+                sched.store(runner.payload(batch, j))
                 self.reference_iterations[j].append(runner.iteration)
             elif rec["role"] == "test":
                 testing.append(j)
             records.append(rec)
         results = {}
         if testing:
-            res = runner._change_tests(batch, batch["params"], testing, refs=[self.schedules[j].reference() for j in testing],
-                                       generators=[self.generators[j] for j in testing])
+            res = runner.change_tests(batch, testing, refs=[self.schedules[j].reference() for j in testing],
+                                      generators=[self.generators[j] for j in testing])
             results = dict(zip(testing, res))
         for j, (sched, rec) in enumerate(zip(self.schedules, records)):
             sched.end_iteration(rec, results.get(j))
