@@ -28,8 +28,8 @@ per-call overhead. :class:`SeedBatchedRunner` trains ``S`` seeds of one
 
 Every random stream is per seed (env generator, action noise, bootstrap), and every
 operation treats the seeds' slices alike (a batch of one is padded, see
-:func:`_stacked_forward`), so a seed's result does not depend on which other seeds share its
-batch (bitwise, tested at the paper's N = 100). Results are *statistically* those of
+:func:`~torchrl_nsd.engines._stacked.stacked_module`), so a seed's result does not depend on
+which other seeds share its batch (bitwise, tested at the paper's N = 100). Results are *statistically* those of
 the one-run Trainer path, not bitwise: the action noise of a batch is drawn in one call per
 seed instead of one per step. Supported: the paper's continuous tasks (``"pendulum"``,
 ``"mountain_car"``) with a Gaussian policy.
@@ -54,13 +54,11 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import AddStateIndependentNormalScale
 from torch import nn
-from torch.func import functional_call, vmap
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType
-from torchrl.modules import MLP, IndependentNormal
+from torchrl.modules import IndependentNormal
 
-from .._trajectories import first_episode_mask
-from .._trajectories import mean_return
+from .._trajectories import first_episode_mask, mean_return
 from .._validation import check_device, check_seed
 from ..adaptation import OptimizerReset
 from ..collectors._policy import _PolicyPlan
@@ -70,79 +68,13 @@ from ..detection.schedule import NSDSchedule
 from ..envs.tasks import TASKS
 from ..estimators import PerDecisionISEstimator
 from ..objectives.gpomdp import gpomdp_surrogate
+from ._stacked import stacked_forward, stacked_module
 from .result import RunResult
 from .trainer import NSDConfig, baseline_lr_scheduler, drift_schedule, make_env, make_policy, schedule_kwargs
 
 __all__ = ["SeedBatchedRunner"]
 
 _TEST_CHUNK = 4  # testing seeds per change-test call (see SeedBatchedRunner._detect)
-
-
-# activations whose in-place form autograd differentiates from the result alone (as the
-# out-of-place one), so they may overwrite a Linear's output (see _stacked_module)
-_IN_PLACE = {nn.Tanh: torch.Tensor.tanh_}
-
-
-def _stacked_module(module: nn.Module, params: dict, prefix: str = ""):
-    """``module`` with stacked parameters ``params[name]`` of shape ``[S, ...]``, as a function of ``x``.
-
-    The same as ``vmap(functional_call(module, ...))``, which it falls back to, with a fast
-    path for the layers of an MLP: ``nn.Linear`` as one ``baddbmm`` over the seeds (about
-    twice as fast as vmap's batching rule on these shapes) and parameter-free modules
-    (activations) applied directly. Built once per set of parameters and applied many times
-    (the rollout applies it at every step): the weights' transposes and the biases' views
-    are made here, once, so a step runs (and its backward goes through) only the layers'
-    own operations.
-    """
-    if type(module) in (nn.Sequential, MLP):
-        single = next(iter(params.values())).shape[0] == 1
-        layers, previous = [], None
-        for name, child in module.named_children():
-            layer = _stacked_module(child, params, f"{prefix}{name}.")
-            in_place = _IN_PLACE.get(type(child))
-            if in_place is not None and type(previous) is nn.Linear and not single and not (
-                child._forward_hooks or child._forward_pre_hooks
-            ):
-                # the activation in place on the Linear's fresh output: the same numbers without
-                # a new [S, M, width] tensor per layer and step (measured ~30% less time for the
-                # MLP forward of 200 steps at S = 50, whose activations the backward keeps)
-                layer = in_place
-            layers.append(layer)
-            previous = child
-
-        def forward(x):
-            for layer in layers:
-                x = layer(x)
-            return x
-
-        return forward
-    if type(module) is nn.Linear:
-        w, b = params[f"{prefix}weight"], params.get(f"{prefix}bias")
-        wt, bias, out_dim = w.transpose(1, 2), None if b is None else b.unsqueeze(1), w.shape[1]
-        single = w.shape[0] == 1
-        if single:  # a batch of one takes another GEMM path with other roundings: pad to two
-            wt = wt.expand(2, -1, -1)
-            bias = None if bias is None else bias.expand(2, -1, -1)
-
-        def linear(x):
-            flat = x if x.ndim == 3 else x.reshape(x.shape[0], -1, x.shape[-1])  # [S, M, in]
-            if single:
-                flat = flat.expand(2, -1, -1)
-            out = torch.bmm(flat, wt) if bias is None else torch.baddbmm(bias, flat, wt)
-            if single:
-                out = out[:1]
-            return out if x.ndim == 3 else out.reshape(*x.shape[:-1], out_dim)
-
-        return linear
-    if next(module.parameters(recurse=True), None) is None and not list(module.buffers()):
-        return module  # activation: elementwise, nothing per seed
-    own = {k[len(prefix):]: v for k, v in params.items() if k.startswith(prefix)}
-    return lambda x: vmap(lambda p, y: functional_call(module, p, (y,)))(own, x)
-
-
-def _stacked_forward(module: nn.Module, params: dict, x: torch.Tensor, prefix: str = ""):
-    """``module`` applied once with stacked parameters ``params[name]`` (``[S, ...]``) to ``x``."""
-    return _stacked_module(module, params, prefix)(x)
 
 
 FORK_DRIFT_FIELDS = frozenset({"iterations", "drift", "drift_onset", "drift_slope", "drift_duration"})
@@ -404,14 +336,14 @@ class SeedBatchedRunner:
         """``(loc, scale)`` of every seed's policy on its observations ``[S, ..., obs_dim]``."""
         params = dict(params.items())  # a TensorDict's parameters (:attr:`params`) as the plain dict
         if self._state_independent_scale:  # the MLP on the states, the scale once per seed
-            loc = _stacked_forward(self.net[0], params, obs, "0.")
+            loc = stacked_forward(self.net[0], params, obs, "0.")
             return loc, self._scale(params, loc.shape)
-        return _stacked_forward(self.net, params, obs)
+        return stacked_forward(self.net, params, obs)
 
     def _scale(self, params, shape: torch.Size) -> torch.Tensor:
         """The state-independent scale of every seed, expanded to ``shape`` (``[S, ..., d]``)."""
         probe = torch.zeros((shape[0], 1, shape[-1]), dtype=next(self.net[1].parameters()).dtype, device=self.device)
-        scale = _stacked_forward(self.net[1], params, probe, "1.")[1]  # [S, 1, d]
+        scale = stacked_forward(self.net[1], params, probe, "1.")[1]  # [S, 1, d]
         return scale.reshape(shape[0], *(1,) * (len(shape) - 2), shape[-1]).expand(shape)
 
     # ----------------------------------------------------------------- rollout
@@ -436,13 +368,13 @@ class SeedBatchedRunner:
             scale = self._scale(params, (len(self.seeds), n, act_dim))
             with torch.no_grad():
                 noise = (eps * scale.unsqueeze(2)).movedim(2, 0).contiguous()  # [T, S, N, act_dim]
-            mlp = _stacked_module(self.net[0], params, "0.")
+            mlp = stacked_module(self.net[0], params, "0.")
 
             def act(t: int, values: dict) -> None:
                 loc = mlp(values["observation"])
                 values.update(loc=loc, scale=scale, action=loc.detach() + noise[t])
         else:
-            policy = _stacked_module(self.net, params)
+            policy = stacked_module(self.net, params)
 
             def act(t: int, values: dict) -> None:
                 loc, step_scale = policy(values["observation"])
