@@ -64,6 +64,7 @@ from ..adaptation import OptimizerReset
 from ..collectors._policy import _PolicyPlan
 from ..collectors.rollout import BatchDrift, rollout_steps, split_env
 from ..detection.batch_comparison import change_test_from_distributions
+from ..detection.protocol import ScheduleDriver
 from ..detection.schedule import NSDSchedule
 from ..envs.tasks import TASKS
 from ..estimators import PerDecisionISEstimator
@@ -74,7 +75,7 @@ from .trainer import NSDConfig, baseline_lr_scheduler, drift_schedule, make_env,
 
 __all__ = ["SeedBatchedRunner"]
 
-_TEST_CHUNK = 4  # testing seeds per change-test call (see SeedBatchedRunner._detect)
+_TEST_CHUNK = 4  # testing seeds per change-test call (see SeedBatchedRunner._chunked_tests)
 
 
 FORK_DRIFT_FIELDS = frozenset({"iterations", "drift", "drift_onset", "drift_slope", "drift_duration"})
@@ -135,8 +136,7 @@ class SeedState:
         if c.detector:
             self.adaptation = OptimizerReset(opt, regime_lr=c.regime_lr, params=self.policy.parameters())
             self.schedule = NSDSchedule(**schedule_kwargs(c), on_arm=[self.adaptation.on_arm],
-                                        on_alarm=[self.adaptation.on_alarm])
-            self.schedule.iteration = iteration
+                                        on_alarm=[self.adaptation.on_alarm], first_iteration=iteration)
             self.bootstrap = torch.Generator().manual_seed(int(c.seed))
         elif c.baseline_regime_lr:
             self.lr_scheduler = baseline_lr_scheduler(opt, c)
@@ -158,7 +158,7 @@ class SeedBatchedRunner:
             construction, and must define ``on_iteration(runner, batch)``, called at every
             iteration after the batch is collected and NSD-RL's schedules have handled it
             (``runner.states[j].schedule.history[-1]`` is seed ``j``'s record of this
-            iteration, ``runner.states[j].returns[-1]`` its mean return), before the G(PO)MDP
+            iteration, ``runner.last_returns[j]`` its mean return), before the G(PO)MDP
             update; ``runner.iteration`` is the batch's iteration and :attr:`params` its
             parameters. The ``batch`` is :meth:`collect`'s, detached (rows
             ``runner.num_seeds`` and beyond are the shadow copy of a lone seed);
@@ -250,6 +250,11 @@ class SeedBatchedRunner:
     policies = property(lambda self: tuple(s.policy for s in self.states), doc="Each seed's actor.")
     optimizers = property(lambda self: tuple(s.optimizer for s in self.states), doc="Each seed's Adam.")
     returns = property(lambda self: tuple(s.returns for s in self.states), doc="Each seed's mean returns.")
+
+    @property
+    def last_returns(self) -> list[float]:
+        """Each seed's mean return of the last batch collected (``states[j].returns[-1]``)."""
+        return [s.returns[-1] for s in self.states]
 
     def _bind(self, observers: Sequence) -> None:
         for obs in observers:
@@ -419,27 +424,17 @@ class SeedBatchedRunner:
 
     # -------------------------------------------------------------- detection
     def _detect(self, batch: TensorDict) -> None:
-        records, testing = {}, []
-        for j, state in enumerate(self.states):
-            sched = state.schedule
-            if sched is None:
-                continue
-            records[j] = sched.begin_iteration(state.returns[-1])
-            role = records[j]["role"]
-            if role == "store":  # line 6: the schedule keeps seed j's batch and parameters
-                sched.store(self.payload(batch, j))
-            elif role == "test":
-                testing.append(j)
-        results = {}
-        # lines 9–10, a few testing seeds per call on the CPU: the evaluations of 20 000 states
-        # per seed stay in cache (all 50 seeds at once were measured ~1.4x slower per seed); on
-        # another device (a GPU) every testing seed in one call (fewer kernel launches)
+        """Lines 5–19 of Algorithm 1 for every seed: its schedule stepped over ``batch`` by one driver."""
+        ScheduleDriver(self.schedules).step(self.last_returns, payload=lambda j: self.payload(batch, j),
+                                            test=lambda testing, refs, _: self._chunked_tests(batch, testing, refs))
+
+    def _chunked_tests(self, batch: TensorDict, testing: list[int], refs: list) -> list:
+        """:meth:`change_tests` of the testing seeds, a few per call on the CPU: the evaluations of
+        20 000 states per seed stay in cache (all 50 seeds at once were measured ~1.4x slower per
+        seed); on another device (a GPU) every testing seed in one call (fewer kernel launches)."""
         size = _TEST_CHUNK if self.device.type == "cpu" else max(1, len(testing))
-        for start in range(0, len(testing), size):
-            chunk = testing[start : start + size]
-            results.update(zip(chunk, self.change_tests(batch, chunk)))
-        for j, record in records.items():
-            self.states[j].schedule.end_iteration(record, results.get(j))
+        return [res for start in range(0, len(testing), size)
+                for res in self.change_tests(batch, testing[start : start + size], refs[start : start + size])]
 
     def payload(self, batch: TensorDict, j: int) -> tuple[TensorDict, TensorDict]:
         """Seed ``j``'s part of this iteration's (detached) ``batch`` and its parameters :attr:`params`:

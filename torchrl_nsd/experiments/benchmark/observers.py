@@ -37,6 +37,7 @@ from tensordict import TensorDict
 
 from ..._trajectories import trajectory_returns
 from ...adaptation import ShrinkAndPerturb
+from ...detection.protocol import ScheduleDriver
 from ...detection.returns_test import returns_change_test
 from ...detection.schedule import NSDSchedule
 from ...detection.streaming_schedule import StreamingSchedule
@@ -77,10 +78,8 @@ def observer_schedules(runner, **overrides) -> list[NSDSchedule]:
     """One :class:`NSDSchedule` per seed with the runner's k, K, ī and re-arming (and ``overrides``),
     no callbacks, at the runner's iteration (an observer bound to a forked run sees the iterations
     from there)."""
-    schedules = [NSDSchedule(**{**schedule_kwargs(runner.cfg), **overrides}) for _ in range(runner.num_seeds)]
-    for sched in schedules:
-        sched.iteration = runner.iteration
-    return schedules
+    return [NSDSchedule(**{**schedule_kwargs(runner.cfg), **overrides}, first_iteration=runner.iteration)
+            for _ in range(runner.num_seeds)]
 
 
 class ReturnsTestObserver:
@@ -108,23 +107,14 @@ class ReturnsTestObserver:
         self.generators = [torch.Generator().manual_seed(s + BOOTSTRAP_SEED_OFFSET) for s in runner.seeds[: runner.num_seeds]]
 
     def on_iteration(self, runner, batch: TensorDict) -> None:
-        records, testing = [], []
-        for j, sched in enumerate(self.schedules):
-            rec = sched.begin_iteration(runner.states[j].returns[-1])
-            if rec["role"] == "store":
-                sched.store(batch_rows(batch, j).clone())
-            elif rec["role"] == "test":
-                testing.append(j)
-            records.append(rec)
-        results = {}
-        if testing:
+        def test(testing, refs, _records):
             new = torch.stack([batch_rows(batch, j) for j in testing])
-            old = torch.stack([self.schedules[j].reference() for j in testing])
-            res = returns_change_test(new, old, alpha=self.alpha, num_resamples=self.num_resamples,
+            res = returns_change_test(new, torch.stack(refs), alpha=self.alpha, num_resamples=self.num_resamples,
                                       generator=[self.generators[j] for j in testing], method=self.method)
-            results = {j: res[q] for q, j in enumerate(testing)}
-        for j, (sched, rec) in enumerate(zip(self.schedules, records)):
-            sched.end_iteration(rec, results.get(j))
+            return [res[q] for q in range(len(testing))]
+
+        ScheduleDriver(self.schedules).step(runner.last_returns, payload=lambda j: batch_rows(batch, j).clone(),
+                                            test=test)
 
     def alarms(self) -> list[list[int]]:
         """Per seed, the alarm iterations."""
@@ -159,19 +149,17 @@ class StreamingObserver:
             raise ValueError("StreamingObserver needs a fixed activation iteration, not 'auto'")
         self.schedules = [
             StreamingSchedule(self.detector_cls, self.params, activation=cfg.activation, rearm_after=cfg.rearm_after,
-                              value_scale=self.value_scale)
+                              value_scale=self.value_scale, first_iteration=runner.iteration)
             for _ in range(runner.num_seeds)
         ]
 
     @property
     def values(self) -> list[list[float]]:
         """Per seed, the values fed to its detectors."""
-        return [[r["value"] for r in s.history if r["value"] is not None] for s in self.schedules]
+        return [[r.value for r in s.history if r.value is not None] for s in self.schedules]
 
     def on_iteration(self, runner, batch: TensorDict) -> None:
-        scales = batch_noise_scale(batch).tolist()
-        for j, sched in enumerate(self.schedules):
-            sched.update(runner.states[j].returns[-1], noise_scale=scales[j])
+        ScheduleDriver(self.schedules).step(runner.last_returns, noise_scales=batch_noise_scale(batch).tolist())
 
     def alarms(self) -> list[list[int]]:
         """Per seed, the alarm iterations."""

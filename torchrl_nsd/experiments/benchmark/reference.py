@@ -38,6 +38,7 @@ import torch
 from tensordict import TensorDict
 
 from ..._validation import check_positive_int
+from ...detection.protocol import ScheduleDriver
 from ...detection.schedule import NSDSchedule
 from .observers import observer_schedules
 
@@ -83,22 +84,14 @@ class FixedReferenceObserver:
         self.reference_iterations: list[list[int]] = [[] for _ in range(n)]
 
     def on_iteration(self, runner, batch: TensorDict) -> None:
-        records, testing = [], []
-        for j, sched in enumerate(self.schedules):
-            rec = sched.begin_iteration(runner.states[j].returns[-1])
-            if rec["role"] == "store":  # a batch that becomes the reference
-                sched.store(runner.payload(batch, j))
-                self.reference_iterations[j].append(runner.iteration)
-            elif rec["role"] == "test":
-                testing.append(j)
-            records.append(rec)
-        results = {}
-        if testing:
-            res = runner.change_tests(batch, testing, refs=[self.schedules[j].reference() for j in testing],
-                                      generators=[self.generators[j] for j in testing])
-            results = dict(zip(testing, res))
-        for j, (sched, rec) in enumerate(zip(self.schedules, records)):
-            sched.end_iteration(rec, results.get(j))
+        def take(j: int):  # a batch that becomes the reference
+            self.reference_iterations[j].append(runner.iteration)
+            return runner.payload(batch, j)
+
+        ScheduleDriver(self.schedules).step(
+            runner.last_returns, payload=take,
+            test=lambda testing, refs, _: runner.change_tests(batch, testing, refs, [self.generators[j] for j in testing]),
+        )
 
     def alarms(self) -> list[list[int]]:
         """Per seed, the alarm iterations."""
