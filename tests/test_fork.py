@@ -12,7 +12,8 @@ from torchrl_nsd.engines.branching import branch_point, run_branched
 from torchrl_nsd.experiments.benchmark import BenchmarkScenario, BenchmarkSpec
 from torchrl_nsd.experiments.benchmark import run as run_module
 from torchrl_nsd.experiments.benchmark.run import execute_task, run_tasks
-from torchrl_nsd.experiments.benchmark.observers import ReturnsTestObserver
+from torchrl_nsd.detection import PageHinkleyDetector
+from torchrl_nsd.experiments.benchmark.observers import ReturnsTestObserver, StreamingObserver
 
 SEEDS = [0, 1]
 
@@ -50,6 +51,20 @@ def test_forked_branches_equal_unshared_runs(branch):
     assert all(torch.equal(a, b) for a, b in zip(got[3], want[3]))
     assert any(want[1]) or any(want[2])  # the branches do alarm: the comparison covers the detectors
     assert trunk.iteration == 7 and len(trunk.returns[0]) == 7  # the trunk itself is untouched
+
+
+def test_a_streaming_observer_bound_to_a_fork_sees_the_iterations_from_the_fork_on():
+    """Bound at ī − 1 (as the benchmark binds its detectors), a streaming detector's records equal those
+    of the same detector bound at iteration 0 of the unshared run, from the fork on: it arms at ī."""
+    cfg, params = _cfg(), dict(threshold=1.0, min_instances=2, delta=0.0, mode="both")
+    alone_obs, fork_obs = (StreamingObserver(PageHinkleyDetector, params, name="ph") for _ in range(2))
+    SeedBatchedRunner(cfg, SEEDS, observers=[alone_obs]).run()
+    trunk = _trunk(cfg, cfg.activation - 1)
+    trunk.fork(cfg, observers=[fork_obs]).run()
+    for alone, forked in zip(alone_obs.schedules, fork_obs.schedules):
+        assert forked.history == alone.history[cfg.activation - 1 :]
+        assert forked.history[1].iteration == cfg.activation and forked.history[1].role == "feed"
+    assert fork_obs.alarms() == alone_obs.alarms() and any(fork_obs.alarms())  # it alarms: a real comparison
 
 
 def test_fork_refuses_what_would_change_the_past():
