@@ -256,3 +256,25 @@ def test_a_rollout_that_stops_once_every_trajectory_ended_learns_and_tests_as_st
             assert torch.equal(x, y), name
     tests = [r for s in a.schedules for r in s.history if r.role == "test"]
     assert tests and [s.history for s in a.schedules] == [s.history for s in b.schedules]
+
+
+def test_the_batch_is_a_tensordict_in_torchrls_layout_and_observers_see_it_detached():
+    cfg = NSDConfig(env="mountain_car", num_envs=4, horizon=300, iterations=2, progress_bar=False)
+    seen = []
+
+    class _Watch:
+        def on_iteration(self, runner, batch):
+            seen.append((batch, list(runner.last_returns)))
+
+    runner = SeedBatchedRunner(cfg, seeds=[0, 3], observers=[_Watch()])
+    batch = runner.collect()
+    assert batch.batch_size == (2, 4, 300) and batch["action_log_prob"].requires_grad  # backward's graph
+    # each seed's mean return by hand: the rewards of each row up to its first done, averaged over rows
+    reward, done = batch["next", "reward"][..., 0].double().numpy(), batch["next", "done"][..., 0].numpy()
+    for j in range(2):
+        by_hand = np.mean([reward[j, i, : int(np.argmax(done[j, i])) + 1].sum() for i in range(4)])
+        assert runner.states[j].returns == [pytest.approx(by_hand, rel=1e-5)]
+    runner.step()
+    (observed, returns), = seen
+    assert not any(v.requires_grad for v in observed.values(include_nested=True, leaves_only=True))
+    assert returns == [s.returns[-1] for s in runner.states] and len(runner.states[0].returns) == 2

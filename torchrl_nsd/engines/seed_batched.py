@@ -21,16 +21,21 @@ per-call overhead. :class:`SeedBatchedRunner` trains ``S`` seeds of one
   schedule (arming, windows, CUSUM, the stored batches, re-arming) and one
   :class:`~torchrl_nsd.adaptation.OptimizerReset` per seed adapts (regime learning rate, Adam
   reset) — the objects :class:`~torchrl_nsd.NonStationarityDetector` drives in the TorchRL
-  path, built from the same :func:`~torchrl_nsd.engines.trainer.schedule_kwargs`; the change
-  tests of all seeds testing at an iteration are one call of
+  path, built from the same :func:`~torchrl_nsd.engines.trainer.schedule_kwargs` and stepped by
+  the same :class:`~torchrl_nsd.detection.protocol.ScheduleDriver`; the change tests of all
+  seeds testing at an iteration are one call of
   :func:`~torchrl_nsd.detection.change_test_from_distributions`, with the bootstrap of each
   seed drawn from that seed's own generator.
+
+Each seed's objects (config, env, policy, Adam, generators, schedule, adaptation, returns) are
+one :class:`SeedState` (``runner.states[j]``); a batch is one ``[S, N, T]``
+:class:`~tensordict.TensorDict` in TorchRL's layout (:meth:`SeedBatchedRunner.collect`).
 
 Every random stream is per seed (env generator, action noise, bootstrap), and every
 operation treats the seeds' slices alike (a batch of one is padded, see
 :func:`~torchrl_nsd.engines._stacked.stacked_module`), so a seed's result does not depend on
-which other seeds share its batch (bitwise, tested at the paper's N = 100). Results are *statistically* those of
-the one-run Trainer path, not bitwise: the action noise of a batch is drawn in one call per
+which other seeds share its batch (bitwise, tested at the paper's N = 100). Results are
+*statistically* those of the one-run Trainer path, not bitwise: the action noise of a batch is drawn in one call per
 seed instead of one per step. Supported: the paper's continuous tasks (``"pendulum"``,
 ``"mountain_car"``) with a Gaussian policy.
 
@@ -38,9 +43,13 @@ Examples:
     >>> from torchrl_nsd import NSDConfig
     >>> cfg = NSDConfig(iterations=3, num_envs=4, horizon=10, drift_onset=1, activation=0,
     ...                     window=2, num_resamples=50, progress_bar=False)
-    >>> results = SeedBatchedRunner(cfg, seeds=[0, 1, 2]).run()
+    >>> runner = SeedBatchedRunner(cfg, seeds=[0, 1, 2])
+    >>> results = runner.run()
     >>> [len(r.returns) for r in results], [r.config["seed"] for r in results]
     ([3, 3, 3], [0, 1, 2])
+    >>> batch = runner.collect()  # one more batch, without learning from it
+    >>> batch.batch_size, batch["next", "reward"].shape, runner.states[2].returns[-1] == runner.last_returns[2]
+    (torch.Size([3, 4, 10]), torch.Size([3, 4, 10, 1]), True)
 """
 from __future__ import annotations
 
