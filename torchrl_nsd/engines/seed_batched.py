@@ -80,7 +80,9 @@ from ..estimators import PerDecisionISEstimator
 from ..objectives.gpomdp import gpomdp_surrogate
 from ._stacked import stacked_forward, stacked_module
 from .result import RunResult
-from .trainer import NSDConfig, baseline_lr_scheduler, drift_schedule, make_env, make_policy, schedule_kwargs
+from .trainer import (
+    NSDConfig, baseline_lr_scheduler, detection_fields, drift_schedule, make_env, make_policy, schedule_kwargs,
+)
 
 __all__ = ["SeedBatchedRunner"]
 
@@ -90,10 +92,7 @@ _TEST_CHUNK = 4  # testing seeds per change-test call (see SeedBatchedRunner._ch
 FORK_DRIFT_FIELDS = frozenset({"iterations", "drift", "drift_onset", "drift_slope", "drift_duration"})
 """What :meth:`SeedBatchedRunner.fork` may change at any iteration (the drift only where it has not acted)."""
 
-FORK_DETECTION_FIELDS = frozenset({
-    "detector", "activation", "window", "alpha", "threshold", "num_resamples", "rearm_after", "regime_lr",
-    "baseline_regime_lr", "reference", "reference_lag",
-})
+FORK_DETECTION_FIELDS = detection_fields()
 """What :meth:`SeedBatchedRunner.fork` may change before the activation ī: nothing of it has acted yet."""
 
 
