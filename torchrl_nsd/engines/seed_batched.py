@@ -35,9 +35,9 @@ Every random stream is per seed (env generator, action noise, bootstrap), and ev
 operation treats the seeds' slices alike (a batch of one is padded, see
 :func:`~torchrl_nsd.engines._stacked.stacked_module`), so a seed's result does not depend on
 which other seeds share its batch (bitwise, tested at the paper's N = 100). Results are
-*statistically* those of the one-run Trainer path, not bitwise: the action noise of a batch is drawn in one call per
-seed instead of one per step. Supported: the paper's continuous tasks (``"pendulum"``,
-``"mountain_car"``) with a Gaussian policy.
+*statistically* those of the one-run Trainer path, not bitwise: the action noise of a batch is
+drawn in one call per seed instead of one per step. Supported: the paper's continuous tasks
+(``"pendulum"``, ``"mountain_car"``) with a Gaussian policy.
 
 Examples:
     >>> from torchrl_nsd import NSDConfig
@@ -452,7 +452,9 @@ class SeedBatchedRunner:
             ``(rows, params)``: ``batch[j : j + 1]`` (``[1, N, T]``) and a copy of
             ``params[j : j + 1]`` (``[1]``).
         """
-        return batch[j : j + 1], self.params[j : j + 1].clone()
+        # built from the cloned slices: a third of TensorDict.clone's time (this runs per storing seed)
+        params = TensorDict({k: v[j : j + 1].clone() for k, v in self.params.items()}, batch_size=[1])
+        return batch[j : j + 1], params
 
     def change_tests(self, batch: TensorDict, testing: Sequence[int], refs: Sequence | None = None,
                      generators: Sequence[torch.Generator] | None = None) -> list:

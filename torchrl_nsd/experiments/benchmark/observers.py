@@ -70,7 +70,8 @@ def batch_noise_scale(batch: TensorDict) -> torch.Tensor:
     the standard deviation of the per-iteration mean-return stream: the "measured scale" of
     the noise model the streaming detectors are calibrated on.
     """
-    per_traj = trajectory_returns(batch["next", "reward"].squeeze(-1).to(torch.float64), batch["collector", "mask"])  # [S, N]
+    reward = batch["next", "reward"].squeeze(-1).to(torch.float64)
+    per_traj = trajectory_returns(reward, batch["collector", "mask"])  # [S, N]
     return per_traj.std(-1) / math.sqrt(per_traj.shape[-1])
 
 

@@ -88,10 +88,10 @@ class FixedReferenceObserver:
             self.reference_iterations[j].append(runner.iteration)
             return runner.payload(batch, j)
 
-        ScheduleDriver(self.schedules).step(
-            runner.last_returns, payload=take,
-            test=lambda testing, refs, _: runner.change_tests(batch, testing, refs, [self.generators[j] for j in testing]),
-        )
+        def test(testing, refs, _records):  # NSD-RL's test against the reference, with this observer's streams
+            return runner.change_tests(batch, testing, refs, [self.generators[j] for j in testing])
+
+        ScheduleDriver(self.schedules).step(runner.last_returns, payload=take, test=test)
 
     def alarms(self) -> list[list[int]]:
         """Per seed, the alarm iterations."""
