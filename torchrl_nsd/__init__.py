@@ -8,6 +8,7 @@ Public names live here; import them from ``torchrl_nsd``:
 """
 from __future__ import annotations
 
+from ._torchrl_compat import guard_weight_sync_finalizer
 from .adaptation import OptimizerReset, ShrinkAndPerturb, reset_optimizer
 from .detection import (
     NSDSchedule,
@@ -43,6 +44,8 @@ from .estimators import PerDecisionISEstimator
 from .objectives import GPOMDPLoss
 from .engines import NSDConfig, SeedBatchedRunner, attach_nsd, make_env, make_nsd_trainer, make_policy
 from .hooks import IterationRecorder, NonStationarityDetector, RNGStateHook, StreamingChangeDetector
+
+guard_weight_sync_finalizer()  # a script with a multi-process torchrl collector exits (see _torchrl_compat)
 
 __version__ = "0.1.0"
 
