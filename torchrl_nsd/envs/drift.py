@@ -149,6 +149,12 @@ class DriftTransform(Transform):
         stale_after: with an ``"iteration"`` clock, warn once (``UserWarning``) after this
             many env steps during which nothing advanced the clock (a forgotten
             :class:`DriftClockHook`); ``None``: never. Default: ``10_000``.
+        stale_after_episodes: with an ``"iteration"`` clock that was never advanced nor set,
+            warn once (``UserWarning``) when the envs have started more than this many
+            episodes per env (``env.reset`` calls, each sub-env of a partial reset counted
+            once): a forgotten clock is reported after a few iterations, before a drift's
+            onset matters. A driven clock can trip it only if its first batch holds more than
+            this many episodes of every env; ``None``: never. Default: ``3``.
 
     Examples:
         >>> from torchrl.envs import GymEnv, TransformedEnv
@@ -174,6 +180,7 @@ class DriftTransform(Transform):
         drift_key: NestedKey = "drift",
         scale: float = 1.0,
         stale_after: int | None = 10_000,
+        stale_after_episodes: int | None = 3,
     ):
         if not callable(schedule):
             raise ValueError(f"schedule must be callable, got {type(schedule).__name__}")
@@ -196,6 +203,11 @@ class DriftTransform(Transform):
         self.stale_after = stale_after
         self._steps_at_clock = 0  # env steps since the "iteration" clock last moved
         self._stale_warned = False
+        if stale_after_episodes is not None:
+            stale_after_episodes = check_positive_int("stale_after_episodes", stale_after_episodes)
+        self.stale_after_episodes = stale_after_episodes
+        self._clock_driven = False  # step_clock / set_clock was ever called
+        self._resets_undriven = 0  # sub-env resets while the clock was never driven
 
     @property
     def clock(self) -> int:
@@ -211,6 +223,7 @@ class DriftTransform(Transform):
         self._clock.fill_(check_positive_int("value", value, minimum=0))
         self._episode_started.fill_(False)
         self._steps_at_clock = 0
+        self._clock_driven = True
 
     def step_clock(self, n: int = 1) -> None:
         """Advances the clock by ``n`` ticks (the learning iteration, for ``"iteration"``).
@@ -221,6 +234,7 @@ class DriftTransform(Transform):
         if check_positive_int("n", n, minimum=0):
             self._clock.add_(n)
             self._steps_at_clock = 0
+            self._clock_driven = True
 
     def note_steps(self, n: int = 1) -> None:
         """Counts ``n`` env steps; warns once when an ``"iteration"`` clock sits still for ``stale_after``.
@@ -232,16 +246,33 @@ class DriftTransform(Transform):
             return
         self._steps_at_clock += n
         if self._steps_at_clock >= self.stale_after:
-            self._stale_warned = True
-            warnings.warn(
-                f"DriftTransform(clock='iteration') stepped the env {self._steps_at_clock} times at clock "
-                f"{self.clock} and nothing advanced its clock, so its schedule never moves (the drift "
-                "never happens). Register DriftClockHook(transform).register(trainer) (attach_nsd does), "
-                "or call transform.step_clock() once per collected batch in a plain loop; "
-                "stale_after=None silences this.",
-                UserWarning,
-                stacklevel=2,
+            self._warn_stale(f"stepped the env {self._steps_at_clock} times", "stale_after")
+
+    def note_resets(self, n: int, num_envs: int) -> None:
+        """Counts ``n`` sub-env resets of ``num_envs``; warns once when an ``"iteration"`` clock
+        that nothing ever drove has seen more than ``stale_after_episodes`` episodes per env.
+
+        ``env.reset`` calls it (the collector's first reset included).
+        """
+        if (self.clock_type != "iteration" or self.stale_after_episodes is None or self._clock_driven
+                or self._stale_warned):
+            return
+        self._resets_undriven += n
+        if self._resets_undriven > self.stale_after_episodes * num_envs:
+            self._warn_stale(
+                f"started {self._resets_undriven} episodes of {num_envs} envs", "stale_after_episodes"
             )
+
+    def _warn_stale(self, what: str, knob: str) -> None:
+        self._stale_warned = True
+        warnings.warn(
+            f"DriftTransform(clock='iteration') {what} at clock {self.clock} and nothing advanced its "
+            "clock, so its schedule never moves (the drift never happens). Register "
+            "DriftClockHook(transform).register(trainer) (attach_nsd does), or call transform.step_clock() "
+            f"once per collected batch in a plain loop; {knob}=None silences this.",
+            UserWarning,
+            stacklevel=3,
+        )
 
     def current_drift(self) -> torch.Tensor:
         """``scale * schedule(clock)`` as a 0-d float32 tensor."""
@@ -280,6 +311,9 @@ class DriftTransform(Transform):
         return self._call(next_tensordict)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        num_envs = tensordict_reset.batch_size.numel()
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        self.note_resets(num_envs if mask is None else int(mask.sum()), num_envs)
         if self.clock_type == "episodes":
             # first reset at a clock value starts episode `clock`; later resets advance it
             self._clock.add_(self._episode_started.long())

@@ -138,6 +138,7 @@ class EpisodeAssembler:
         self.first_batch_starts_episodes = check_bool("first_batch_starts_episodes", first_batch_starts_episodes)
         self.batches_seen = 0
         self.num_dropped = 0  # steps dropped: fragments of episodes whose start was not seen
+        self.num_cut = 0  # episodes pending before the last batch that it did not continue (a reset cut them)
         self.rows_are_episodes = False
         # the steps of the pending fragments, one after the other, and key -> (offset, length,
         # next expected step count or None) into it
@@ -244,6 +245,7 @@ class EpisodeAssembler:
             else:
                 pending[key] = (index, None if seg["last_count"] is None else int(seg["last_count"][j]) + 1)
         # every pending episode that its env did not continue is lost
+        self.num_cut = len(self._pending)
         self.num_dropped += sum(size for _, size, _ in self._pending.values())
         source = data if self._pool is None else torch.cat([self._pool, data], 0)
         self._pool, self._pending, pos = None, {}, 0

@@ -24,6 +24,14 @@ from ``t = 0`` (steps after its first done are ignored, a row without a done is 
 horizon ``T``), the layout of :mod:`torchrl_nsd._trajectories`."""
 
 
+CUT_ROWS_FIX = (
+    "Pass set_truncated=True to the collector (each cut row then ends truncated: a complete episode of the "
+    "batch's length), or layout='rows' to the hook (every row one trajectory of horizon T from t = 0, the "
+    "paper's finite-horizon setting)"
+)
+"""The two fixes for rows that a ``reset_at_each_iter=True`` collector cuts and resets."""
+
+
 class _EpisodeHook(TrainerHookBase):
     """Episode assembly, mean return, warn-once and adaptation binding of a detection hook.
 
@@ -60,6 +68,7 @@ class _EpisodeHook(TrainerHookBase):
             first_batch_starts_episodes=check_bool("first_batch_starts_episodes", first_batch_starts_episodes),
         )
         self._warned: set[str] = set()
+        self._cut_seen = False  # the assembler dropped episodes that a collector reset cut short
 
     def episodes(self, batch: TensorDictBase) -> TensorDictBase:
         """``D_i``: the complete episodes of ``batch`` as an ``[n_episodes, T]`` TensorDict.
@@ -75,9 +84,35 @@ class _EpisodeHook(TrainerHookBase):
         try:
             gather = self.assembler.advance(batch)
             # rows that are whole episodes: the batch is D_i, no need for the assembler's copy of it
-            return batch if self.assembler.rows_are_episodes else gather()
+            episodes = batch if self.assembler.rows_are_episodes else gather()
         except (KeyError, ValueError) as err:
             raise ValueError(f"{self._label} iteration {self.iteration}: {err}") from None
+        self._warn_if_cut(int(episodes.batch_size[0]))
+        return episodes
+
+    def _warn_if_cut(self, n: int) -> None:
+        """Warn once when episodes under way at the end of a batch were not continued in the next.
+
+        The assembler drops such fragments: with ``reset_at_each_iter=True`` and episodes
+        longer than a batch's rows, every row the collector cuts and resets is lost, and a policy
+        that learns to survive longer leaves D_i with only the episodes that end early, then none.
+        """
+        cut = self.assembler.num_cut
+        if not cut:
+            return
+        self._cut_seen = True
+        self._warn_once(
+            "cut", f"{self._label} iteration {self.iteration}: {cut} episodes under way at the end of the "
+            "previous batch were not continued in this one: the collector cut those rows and reset their envs "
+            "(reset_at_each_iter=True with episodes longer than a batch's rows), so their fragments are dropped "
+            f"and this batch holds {n} complete episodes. {CUT_ROWS_FIX}",
+        )
+
+    def _more_episodes_advice(self) -> str:
+        """What to do about a batch with few complete episodes (the cut's fix once rows were seen cut)."""
+        if self._cut_seen:
+            return f"the collector cuts rows and resets their envs, whose fragments are dropped: {CUT_ROWS_FIX}"
+        return "collect more episodes per batch (more envs, longer batches)"
 
     def _episode_returns(self, episodes: TensorDictBase, reward_key, done_key, mask_key):
         """The returns of complete ``episodes`` (a 1-D tensor; ``None`` without any), NaN/inf refused."""

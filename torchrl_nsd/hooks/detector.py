@@ -276,7 +276,7 @@ class NonStationarityDetector(_EpisodeHook):
             self._warn_once(
                 "few", f"NSD-RL iteration {self.iteration}: the batch holds {n} complete episodes (fewer "
                 f"than {FEW_EPISODES}): a change test's effective sample size is at most that, so it has "
-                "little power; collect more episodes per batch (more envs, longer batches)",
+                f"little power; {self._more_episodes_advice()}",
             )
         if record["role"] == "store":  # line 6
             self.schedule.store((self._snapshot(d_i), self._params().clone()))
