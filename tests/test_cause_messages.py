@@ -15,6 +15,7 @@ from torchrl.collectors import Collector
 from torchrl.envs import TransformedEnv
 
 from torchrl_nsd import ClampedRamp, DriftTransform, NonStationarityDetector, VectorPendulumEnv, make_policy
+from torchrl_nsd.collectors import TensorRolloutCollector
 
 N_ENVS, HORIZON = 4, 50
 
@@ -31,9 +32,8 @@ def _detector_run(frames_per_row: int, batches: int, **collector_kw):
                           auto_register_policy_transforms=False, **collector_kw)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        for batch in collector:
-            detector.step(batch)
-    return [r["episodes"] for r in detector.history], [str(w.message) for w in caught]
+        episodes = [int(detector.step(batch)["nsd_episodes"]) for batch in collector]
+    return episodes, [str(w.message) for w in caught]
 
 
 class TestRowsCutByTheCollector:
@@ -58,7 +58,7 @@ class TestRowsCutByTheCollector:
         assert not [m for m in messages if "cut" in m], messages
 
 
-def _drift_run(*, tick: bool, reset_at_each_iter: bool, iterations: int):
+def _drift_run(collector_class, *, tick: bool, reset_at_each_iter: bool, iterations: int):
     """The issue's run: 30 iterations x 4 envs x 50 steps, a ramp from iteration 3, stopped after
     ``iterations``. Returns the iteration during whose collection the stale-clock warning came
     (None: never) and the clock."""
@@ -67,8 +67,9 @@ def _drift_run(*, tick: bool, reset_at_each_iter: bool, iterations: int):
     env = TransformedEnv(VectorPendulumEnv(num_envs=N_ENVS, max_steps=HORIZON, seed=0), drift)
     policy = make_policy(env)
     frames = N_ENVS * HORIZON
-    collector = Collector(env, policy, frames_per_batch=frames, total_frames=frames * 30,
-                          reset_at_each_iter=reset_at_each_iter, auto_register_policy_transforms=False)
+    kw = {"auto_register_policy_transforms": False} if collector_class is Collector else {}
+    collector = collector_class(env, policy, frames_per_batch=frames, total_frames=frames * 30,
+                                reset_at_each_iter=reset_at_each_iter, **kw)
     warned_at = None
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -83,14 +84,19 @@ def _drift_run(*, tick: bool, reset_at_each_iter: bool, iterations: int):
     return warned_at, drift.clock
 
 
+COLLECTORS = pytest.mark.parametrize("collector_class", [Collector, TensorRolloutCollector])
+
+
+@COLLECTORS
 @pytest.mark.parametrize("reset_at_each_iter", [False, True])
-def test_forgotten_drift_clock_warns_before_the_onset(reset_at_each_iter):
-    warned_at, clock = _drift_run(tick=False, reset_at_each_iter=reset_at_each_iter, iterations=4)
+def test_forgotten_drift_clock_warns_before_the_onset(collector_class, reset_at_each_iter):
+    warned_at, clock = _drift_run(collector_class, tick=False, reset_at_each_iter=reset_at_each_iter, iterations=4)
     assert clock == 0  # the drift never happened
     assert warned_at is not None and warned_at < 3
 
 
+@COLLECTORS
 @pytest.mark.parametrize("reset_at_each_iter", [False, True])
-def test_ticked_drift_clock_does_not_warn(reset_at_each_iter):
-    warned_at, clock = _drift_run(tick=True, reset_at_each_iter=reset_at_each_iter, iterations=10)
+def test_ticked_drift_clock_does_not_warn(collector_class, reset_at_each_iter):
+    warned_at, clock = _drift_run(collector_class, tick=True, reset_at_each_iter=reset_at_each_iter, iterations=10)
     assert clock == 10 and warned_at is None

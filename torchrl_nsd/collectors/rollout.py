@@ -68,6 +68,11 @@ class BatchDrift:
         self.values = [(t, t.current_drift()) for t in transforms]
         self._offsets: dict[str, list[torch.Tensor]] = {}
 
+    def note_resets(self, n: int, num_envs: int) -> None:
+        """``n`` of ``num_envs`` envs reset, as ``env.reset`` tells each transform (a stale clock warns)."""
+        for t, _ in self.values:
+            t.note_resets(n, num_envs)
+
     def entries(self, n: int) -> dict:
         """The ``[n, 1]`` drift entries (``drift_key``) written next to the perturbed ones."""
         return {t.drift_key: nu.expand(n, 1) for t, nu in self.values}

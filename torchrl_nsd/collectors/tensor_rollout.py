@@ -144,6 +144,7 @@ class TensorRolloutCollector(BaseCollector):
 
     def _reset_carrier(self, drift: BatchDrift | None = None) -> dict:
         drift = BatchDrift(self._drifts) if drift is None else drift
+        drift.note_resets(self.n_env, self.n_env)
         carrier = self._initial(drift)
         carrier["step_count"] = torch.zeros((self.n_env, 1), dtype=torch.int64, device=self._base.device)
         carrier["traj_ids"] = self._new_traj_ids(self.n_env)
@@ -171,7 +172,9 @@ class TensorRolloutCollector(BaseCollector):
             c["state"] = torch.where(done, fresh["state"], c["state"])
             c["step_count"] = c["step_count"].masked_fill(done, 0)
             mask = done.squeeze(-1)
-            c["traj_ids"] = c["traj_ids"].masked_scatter(mask, self._new_traj_ids(int(mask.sum())))
+            resets = int(mask.sum())
+            drift.note_resets(resets, n)
+            c["traj_ids"] = c["traj_ids"].masked_scatter(mask, self._new_traj_ids(resets))
 
         root = {k: [] for k in ("observation", "state", "step_count", "traj_ids", *plan.out_keys)}
         nxt = {k: [] for k in ("observation", "state", "step_count", "reward", "done", "terminated", "truncated")}
