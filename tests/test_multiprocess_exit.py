@@ -62,3 +62,17 @@ def test_multisync_collector_script_exits(tmp_path):
     assert "batch (2, 2, 10)" in proc.stdout, out  # 2 workers x 2 envs x 10 steps: the data came
     assert "shut down" in proc.stdout, out
     assert proc.returncode == 0, f"the script did not exit within {FINALISE_S} s of its shutdown:\n{out}"
+
+
+def test_scheme_finalizer_skips_only_while_the_interpreter_finalizes(monkeypatch):
+    import torchrl_nsd  # noqa: F401  (importing the package guards the finalizer)
+    from torchrl.weight_update import SharedMemWeightSyncScheme
+
+    calls = []
+    monkeypatch.setattr(SharedMemWeightSyncScheme, "shutdown", lambda self: calls.append(sys.is_finalizing()))
+    scheme = SharedMemWeightSyncScheme()
+    scheme.__del__()  # an ordinary collection: the scheme shuts down
+    monkeypatch.setattr(sys, "is_finalizing", lambda: True)
+    scheme.__del__()  # at interpreter finalisation: skipped (its queue thread could never start)
+    monkeypatch.undo()
+    assert calls == [False]

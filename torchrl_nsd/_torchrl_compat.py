@@ -22,6 +22,7 @@ Outside finalisation ``__del__`` runs unchanged.
 """
 from __future__ import annotations
 
+import functools
 import sys
 
 __all__: list[str] = []
@@ -30,13 +31,12 @@ __all__: list[str] = []
 def _skip_while_finalizing(finalizer):
     """``finalizer`` (a ``__del__``) that does nothing once ``sys.is_finalizing()``."""
 
+    @functools.wraps(finalizer)
     def __del__(self):
-        if sys.is_finalizing():
+        if sys.is_finalizing():  # a thread started now never runs: Thread.start would wait forever
             return
         finalizer(self)
 
-    __del__.__wrapped__ = finalizer
-    __del__.__doc__ = finalizer.__doc__
     return __del__
 
 
