@@ -252,13 +252,14 @@ class DriftTransform(Transform):
         """Counts ``n`` sub-env resets of ``num_envs``; warns once when an ``"iteration"`` clock
         that nothing ever drove has seen more than ``stale_after_episodes`` episodes per env.
 
-        ``env.reset`` calls it (the collector's first reset included).
+        ``env.reset`` calls it (the collector's first reset included), and so does the library's
+        fast collector. A clock restored non-zero (a checkpoint) counts as driven.
         """
         if (self.clock_type != "iteration" or self.stale_after_episodes is None or self._clock_driven
                 or self._stale_warned):
             return
         self._resets_undriven += n
-        if self._resets_undriven > self.stale_after_episodes * num_envs:
+        if self._resets_undriven > self.stale_after_episodes * num_envs and self.clock == 0:
             self._warn_stale(
                 f"started {self._resets_undriven} episodes of {num_envs} envs", "stale_after_episodes"
             )
