@@ -150,11 +150,12 @@ class DriftTransform(Transform):
             many env steps during which nothing advanced the clock (a forgotten
             :class:`DriftClockHook`); ``None``: never. Default: ``10_000``.
         stale_after_episodes: with an ``"iteration"`` clock that was never advanced nor set,
-            warn once (``UserWarning``) when the envs have started more than this many
-            episodes per env (``env.reset`` calls, each sub-env of a partial reset counted
-            once): a forgotten clock is reported after a few iterations, before a drift's
-            onset matters. A driven clock can trip it only if its first batch holds more than
-            this many episodes of every env; ``None``: never. Default: ``3``.
+            warn once (``UserWarning``) when the envs have begun this many episodes per env
+            after their first (``env.reset`` calls, each sub-env of a partial reset counted
+            once, the first reset included): with one episode per env and batch, a forgotten
+            clock is reported within 3 iterations, before a drift's onset matters. A driven
+            clock trips it only if its first batch begins that many episodes of every env
+            after the first; ``None``: never. Default: ``3``.
 
     Examples:
         >>> from torchrl.envs import GymEnv, TransformedEnv
@@ -208,6 +209,8 @@ class DriftTransform(Transform):
         self.stale_after_episodes = stale_after_episodes
         self._clock_driven = False  # step_clock / set_clock was ever called
         self._resets_undriven = 0  # sub-env resets while the clock was never driven
+        self._steps_seen = 0  # env steps noted, and their number at the last counted reset
+        self._steps_at_reset = 0
 
     @property
     def clock(self) -> int:
@@ -242,6 +245,7 @@ class DriftTransform(Transform):
         A clock that nobody advances is a drift that never happens: nothing else would say so.
         ``env.step`` calls it; so do the library's fast rollouts.
         """
+        self._steps_seen += n
         if self.clock_type != "iteration" or self.stale_after is None or self._stale_warned:
             return
         self._steps_at_clock += n
@@ -250,7 +254,7 @@ class DriftTransform(Transform):
 
     def note_resets(self, n: int, num_envs: int) -> None:
         """Counts ``n`` sub-env resets of ``num_envs``; warns once when an ``"iteration"`` clock
-        that nothing ever drove has seen more than ``stale_after_episodes`` episodes per env.
+        that nothing ever drove has seen ``stale_after_episodes`` episodes per env after the first.
 
         ``env.reset`` calls it (the collector's first reset included), and so does the library's
         fast collector. A clock restored non-zero (a checkpoint) counts as driven.
@@ -258,8 +262,11 @@ class DriftTransform(Transform):
         if (self.clock_type != "iteration" or self.stale_after_episodes is None or self._clock_driven
                 or self._stale_warned):
             return
+        if n >= num_envs and self._resets_undriven and self._steps_seen == self._steps_at_reset:
+            return  # every env reset again before any step (reset_at_each_iter): no episode begun
+        self._steps_at_reset = self._steps_seen
         self._resets_undriven += n
-        if self._resets_undriven > self.stale_after_episodes * num_envs and self.clock == 0:
+        if self._resets_undriven >= (self.stale_after_episodes + 1) * num_envs and self.clock == 0:
             self._warn_stale(
                 f"started {self._resets_undriven} episodes of {num_envs} envs", "stale_after_episodes"
             )
