@@ -48,7 +48,7 @@ def _outcome(trainer, hooks):
     return {
         "params": [p.detach().clone() for p in hooks["policy"].parameters()],
         "detections": list(det.detections),
-        "history": [dict(r) for r in det.history],
+        "history": [r.to_dict() for r in det.history],
         "rows": [dict(r) for r in hooks["recorder"].rows],
         "adam": [(s["step"].clone(), s["exp_avg"].clone(), s["exp_avg_sq"].clone()) for s in opt_state.values()],
         "lr": trainer.optimizer.param_groups[0]["lr"],
