@@ -106,6 +106,7 @@ class _EpisodeHook(TrainerHookBase):
             "previous batch were not continued in this one: the collector cut those rows and reset their envs "
             "(reset_at_each_iter=True with episodes longer than a batch's rows), so their fragments are dropped "
             f"and this batch holds {n} complete episodes. {CUT_ROWS_FIX}",
+            stacklevel=5,  # the caller of the hook's step (step -> episodes -> here -> _warn_once)
         )
 
     def _more_episodes_advice(self) -> str:
@@ -128,10 +129,10 @@ class _EpisodeHook(TrainerHookBase):
         returns = self._episode_returns(episodes, reward_key, done_key, mask_key)
         return None if returns is None else float(returns.mean(-1))
 
-    def _warn_once(self, what: str, message: str) -> None:
+    def _warn_once(self, what: str, message: str, stacklevel: int = 3) -> None:
         if what not in self._warned:
             self._warned.add(what)
-            warnings.warn(message, UserWarning, stacklevel=3)
+            warnings.warn(message, UserWarning, stacklevel=stacklevel)
 
     @property
     def optimizer(self):
