@@ -317,7 +317,7 @@ class NonStationarityDetector(_EpisodeHook):
         return [(
             "few", f"NSD-RL iteration {self.iteration}: the batch holds {n} complete episodes (fewer "
             f"than {FEW_EPISODES}): a change test's effective sample size is at most that, so it has "
-            "little power; collect more episodes per batch (more envs, longer batches)",
+            f"little power; {self._more_episodes_advice()}",
         )]
 
     __call__ = step
