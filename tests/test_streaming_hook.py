@@ -17,7 +17,7 @@ from torchrl_nsd import (
     Step,
     StreamingChangeDetector,
     VectorPendulumEnv,
-    make_policy,
+    make_mlp_policy,
 )
 from torchrl_nsd.detection import ADWINDetector, PageHinkleyDetector
 
@@ -31,7 +31,7 @@ def _setup(magnitude=-5.0, onset=ONSET, iterations=ITERATIONS, n_envs=N_ENVS, ho
     torch.manual_seed(seed)
     drift = DriftTransform(Step(onset=onset, magnitude=magnitude), in_keys=["reward"])
     env = TransformedEnv(VectorPendulumEnv(num_envs=n_envs, max_steps=horizon, seed=seed), drift)
-    policy = make_policy(env)
+    policy = make_mlp_policy(env)
     frames = n_envs * horizon if reset_at_each_iter else n_envs * horizon // 2
     collector = Collector(env, policy, frames_per_batch=frames, total_frames=frames * iterations,
                           reset_at_each_iter=reset_at_each_iter, auto_register_policy_transforms=False)
@@ -173,7 +173,7 @@ def test_registers_in_a_trainer():
     torch.manual_seed(0)
     iterations, n, horizon = 5, 8, 10
     env = VectorPendulumEnv(num_envs=n, max_steps=horizon, seed=0)
-    policy = make_policy(env)
+    policy = make_mlp_policy(env)
     frames = n * horizon
     collector = Collector(env, policy, frames_per_batch=frames, total_frames=frames * iterations,
                           reset_at_each_iter=True, auto_register_policy_transforms=False)

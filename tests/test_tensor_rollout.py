@@ -12,7 +12,7 @@ from torchrl.modules import ProbabilisticActor, TanhNormal
 
 from torchrl_nsd.collectors import TensorRolloutCollector, UnsupportedRolloutError
 from torchrl_nsd.envs import ClampedRamp, Constant, DriftTransform, VectorMountainCarEnv, VectorPendulumEnv, Step
-from torchrl_nsd import NSDConfig, make_env, make_policy, make_nsd_trainer
+from torchrl_nsd import NSDConfig, make_mlp_policy, make_nsd_trainer, make_task_env
 
 N, T = 6, 30
 
@@ -34,7 +34,7 @@ def _mountain_car(seed=5):
     )
 
 
-def _collect(cls, make_env_fn, *, batches=3, horizon=T, policy_fn=make_policy, **kwargs):
+def _collect(cls, make_env_fn, *, batches=3, horizon=T, policy_fn=make_mlp_policy, **kwargs):
     env = make_env_fn()
     torch.manual_seed(0)
     policy = policy_fn(env)
@@ -102,7 +102,7 @@ class TestEquivalenceWithCollector:
 
     @pytest.mark.parametrize(
         "policy_fn, exploration",
-        [(make_policy, ExplorationType.DETERMINISTIC), ("tanh", ExplorationType.RANDOM)],
+        [(make_mlp_policy, ExplorationType.DETERMINISTIC), ("tanh", ExplorationType.RANDOM)],
     )
     def test_generic_policy_path(self, policy_fn, exploration):
         if policy_fn == "tanh":
@@ -122,7 +122,7 @@ class TestEquivalenceWithCollector:
 
 class TestCollectorInterface:
     def test_frames_length_and_stop(self):
-        collector = TensorRolloutCollector(_pendulum(), make_policy(_pendulum()), frames_per_batch=N * 5,
+        collector = TensorRolloutCollector(_pendulum(), make_mlp_policy(_pendulum()), frames_per_batch=N * 5,
                                             total_frames=N * 5 * 3)
         assert len(collector) == 3 and collector.frames_per_batch == 5
         assert [b.batch_size for b in collector] == [torch.Size([N, 5])] * 3
@@ -131,7 +131,7 @@ class TestCollectorInterface:
         def run(seed):
             env = _pendulum()
             torch.manual_seed(0)
-            collector = TensorRolloutCollector(env, make_policy(env), frames_per_batch=N * 10, total_frames=N * 20)
+            collector = TensorRolloutCollector(env, make_mlp_policy(env), frames_per_batch=N * 10, total_frames=N * 20)
             out_seed = collector.set_seed(seed)
             torch.manual_seed(seed)
             return out_seed, [b["next", "observation"] for b in collector]
@@ -143,16 +143,16 @@ class TestCollectorInterface:
 
     def test_state_dict_round_trip(self):
         env = _pendulum()
-        collector = TensorRolloutCollector(env, make_policy(env), frames_per_batch=N * 5, total_frames=N * 50)
+        collector = TensorRolloutCollector(env, make_mlp_policy(env), frames_per_batch=N * 5, total_frames=N * 50)
         it = iter(collector)
         next(it), next(it)
         env.transform.set_clock(4)
         sd = collector.state_dict()
-        ref = Collector(_pendulum(), make_policy(_pendulum()), frames_per_batch=N * 5, total_frames=N * 50,
+        ref = Collector(_pendulum(), make_mlp_policy(_pendulum()), frames_per_batch=N * 5, total_frames=N * 50,
                         auto_register_policy_transforms=False)
         assert set(sd) == set(ref.state_dict())
         env2 = _pendulum()
-        restored = TensorRolloutCollector(env2, make_policy(env2), frames_per_batch=N * 5, total_frames=N * 50)
+        restored = TensorRolloutCollector(env2, make_mlp_policy(env2), frames_per_batch=N * 5, total_frames=N * 50)
         restored.load_state_dict(sd)
         assert restored._frames == collector._frames and restored._iter == collector._iter
         assert env2.transform.clock == 4
@@ -164,10 +164,10 @@ class TestCollectorInterface:
 
     def test_update_policy_weights(self):
         env = _pendulum()
-        policy = make_policy(env)
+        policy = make_mlp_policy(env)
         collector = TensorRolloutCollector(env, policy, frames_per_batch=N * 5)
         collector.update_policy_weights_()  # in place: a no-op
-        other = make_policy(env)
+        other = make_mlp_policy(env)
         collector.update_policy_weights_(other)
         for p, q in zip(policy.parameters(), other.parameters()):
             assert torch.equal(p, q)
@@ -183,7 +183,7 @@ class TestCollectorInterface:
     )
     def test_unsupported_raises(self, make_bad):
         env, policy = make_bad()
-        policy = make_policy(env) if policy is None else policy
+        policy = make_mlp_policy(env) if policy is None else policy
         with pytest.raises(UnsupportedRolloutError, match="Collector"):
             TensorRolloutCollector(env, policy, frames_per_batch=N * 5)
         assert not TensorRolloutCollector.supports(env, policy)
@@ -216,5 +216,5 @@ class TestInTrainer:
 
     def test_factory_env_is_supported(self):
         for env_name in ("pendulum", "mountain_car"):
-            env = make_env(NSDConfig(env=env_name, num_envs=2, horizon=5))
-            assert TensorRolloutCollector.supports(env, make_policy(env))
+            env = make_task_env(NSDConfig(env=env_name, num_envs=2, horizon=5))
+            assert TensorRolloutCollector.supports(env, make_mlp_policy(env))
