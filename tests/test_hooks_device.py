@@ -14,7 +14,7 @@ import pytest
 import torch
 from torchrl.collectors import Collector
 
-from torchrl_nsd import GPOMDPLoss, NonStationarityDetector, StreamingChangeDetector, VectorPendulumEnv, make_policy
+from torchrl_nsd import GPOMDPLoss, NonStationarityDetector, StreamingChangeDetector, VectorPendulumEnv, make_mlp_policy
 
 DETECTORS = {
     "nsd_rl": lambda policy, opt: NonStationarityDetector(policy, window=2, activation=1, num_resamples=100,
@@ -31,7 +31,7 @@ DETECTORS = {
 def _loop(make_detector, context):
     torch.manual_seed(0)
     env = VectorPendulumEnv(num_envs=12, max_steps=20, seed=0)
-    policy = make_policy(env)
+    policy = make_mlp_policy(env)
     loss = GPOMDPLoss(policy)
     opt = torch.optim.Adam(loss.parameters(), lr=5e-3)
     detector = make_detector(policy, opt)

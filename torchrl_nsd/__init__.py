@@ -8,6 +8,7 @@ Public names live here; import them from ``torchrl_nsd``:
 """
 from __future__ import annotations
 
+from ._torchrl_compat import guard_weight_sync_finalizer
 from .adaptation import OptimizerReset, ShrinkAndPerturb, reset_optimizer
 from .detection import (
     ADWINDetector,
@@ -55,6 +56,8 @@ from .engines import (
     make_task_env,
 )
 from .hooks import IterationRecorder, NonStationarityDetector, RNGStateHook, StreamingChangeDetector
+
+guard_weight_sync_finalizer()  # a script with a multi-process torchrl collector exits (see _torchrl_compat)
 
 __version__ = "0.1.0"
 

@@ -4,12 +4,14 @@ While the policy learns, neither the plain returns test (the returns move with t
 NSD-RL (Eq. 10: the importance weights between θ_i and θ_{i−k} collapse over a 200-step horizon,
 Chatterjee & Diaconis, arXiv:1511.01437) is a usable two-sample test. *Sentinel episodes* keep one
 that is exact whatever the learner does: a share ε of the envs act with a copy of the policy
-frozen when the detector arms (refreshed at each re-arming; the defensive mixture of Owen,
-*Monte Carlo theory, methods and examples*, §9.11, with one component kept apart). Under H0
-(the environment did not change) the sentinel episodes of ``D_i`` and of ``D_{i−k}`` are i.i.d.
+frozen before the first batch of an arming or of a 2k window (the defensive mixture of Owen,
+*Monte Carlo theory, methods and examples*, §9.11, with its reference component kept apart). Under
+H0 (the environment did not change) the sentinel episodes of ``D_i`` and of ``D_{i−k}`` are i.i.d.
 draws of one trajectory distribution, so the two-sample bootstrap test of their returns
 (:func:`~torchrl_nsd.detection.returns_change_test`) has its nominal size, and, the batches of one
-2k window being disjoint, the windowed CUSUM's ARL0 (Eq. 27) holds as for i.i.d. tests.
+2k window being disjoint, the windowed CUSUM's ARL0 (Eq. 27) holds as for i.i.d. tests. Measured
+on ``pendulum-learning-fast`` (``docs/benchmark/sentinel.md``, 48 seeds, ε = 10 %): 4.3 % rejections
+of 3360 no-change tests at α = 5 %, the paper's ramp detected within 20 iterations in 47 of 48 runs.
 
 The rows of a batch that a sentinel acted in carry ``True`` under ``sentinel_key`` (per step, as
 :class:`~torchrl_nsd.collectors.sentinel.SentinelPolicy` writes it; a row is a sentinel episode

@@ -62,8 +62,9 @@ class SentinelObserver:
 
     Args:
         num_sentinels: sentinel episodes per seed and iteration (ε·N of a routed batch).
-        refresh: ``"arming"`` (the frozen copy is the policy at each (re-)arming) or ``"window"``
-            (the policy at the start of each 2k window).
+        refresh: ``"window"`` (default: the frozen copy is the policy at the start of each 2k
+            window) or ``"arming"`` (the policy at each (re-)arming; measured powerless while the
+            policy learns, ``docs/benchmark/sentinel.md``).
         name: the detector's name in the results.
         **schedule_overrides: passed to :func:`observer_schedules` (e.g. ``threshold=``).
 
@@ -74,7 +75,7 @@ class SentinelObserver:
         sentinel: the sentinel runner (``None`` before :meth:`bind`).
     """
 
-    def __init__(self, *, num_sentinels: int = 10, refresh: str = "arming", name: str = "sentinel",
+    def __init__(self, *, num_sentinels: int = 10, refresh: str = "window", name: str = "sentinel",
                  **schedule_overrides):
         if int(num_sentinels) < 2:
             raise ValueError(f"num_sentinels must be at least 2 (a two-sample test), got {num_sentinels!r}")
