@@ -58,7 +58,7 @@ initial states and action noise; the learner's streams are untouched)."""
 
 
 class SentinelObserver:
-    """Sentinel episodes of the policy frozen at each arming, tested under NSD-RL's schedule.
+    """Sentinel episodes of a policy frozen at each 2k window (or arming), tested under NSD-RL's schedule.
 
     Args:
         num_sentinels: sentinel episodes per seed and iteration (ε·N of a routed batch).
@@ -103,7 +103,7 @@ class SentinelObserver:
         self.generators = [torch.Generator().manual_seed(s + BOOTSTRAP_SEED_OFFSET) for s in seeds]
 
     def _refresh(self, j: int, iteration: int) -> None:
-        """Seed ``j`` arms: its sentinels act from now on with the learner's current parameters."""
+        """Seed ``j``'s sentinels act from now on with the learner's current parameters (θ_i, before its update)."""
         self.sentinel.policies[j].load_state_dict(self._runner.policies[j].state_dict())
 
     def on_iteration(self, runner, batch) -> None:
@@ -120,7 +120,7 @@ class SentinelObserver:
                 s.end_iteration(rec)
             return
         self.sentinel.iteration = runner.iteration  # the same drift clock, and the learner's drift
-        for mine, theirs in zip(self.sentinel.drift, runner.drift):  # (a forked control run has none)
+        for mine, theirs in zip(self.sentinel.drift, runner.drift):  # (a control forked with drift=False: none)
             mine.schedule = theirs.schedule
         sb = self.sentinel.collect()
         rows = [batch_rows(sb, j) for j in range(len(self.schedules))]
