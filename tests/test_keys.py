@@ -1,6 +1,7 @@
 """One key convention: ``set_keys`` with TorchRL's leaf-name semantics on real TorchRL batches.
 
-Every class that reads a TensorDict (the loss, the estimator, the episode assembler, the recorder)
+Every class that reads a TensorDict (the loss, the estimator, the episode assembler, the recorder,
+the detection hooks)
 renames its entries with ``set_keys(name=key)``, next-step entries by their leaf name
 (``set_keys(reward="my_r")`` reads ``("next", "my_r")``, as ``torchrl.objectives.ReinforceLoss``).
 Oracle: the same class with its default keys on the batch as the collector wrote it; renaming
@@ -8,6 +9,7 @@ the entries and the keys together must give the same numbers, bit for bit.
 """
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import pytest
@@ -16,7 +18,9 @@ from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.envs import GymEnv, StepCounter, TransformedEnv
 
-from torchrl_nsd import GPOMDPLoss, IterationRecorder, PerDecisionISEstimator
+from torchrl_nsd import (
+    GPOMDPLoss, IterationRecorder, NonStationarityDetector, PerDecisionISEstimator, StreamingChangeDetector,
+)
 from torchrl_nsd.engines.trainer import make_mlp_policy
 from torchrl_nsd.envs import VectorPendulumEnv
 from torchrl_nsd.estimators import EpisodeAssembler
@@ -123,3 +127,92 @@ def test_the_padded_batches_hold_padding(row_batches):
     # the mask rename above is only a check if some steps are padding
     _, _, padded = row_batches
     assert all(not bool(b["collector", "mask"].all()) for b in padded)
+
+
+# -- the detection hooks: their keys, and the estimator and assembler they own -----------------
+HOOK_KEYS = dict(reward="my_r", done=("ends", "d"), mask=("my", "mask"), traj_ids=("my", "traj"), step_count="t")
+
+
+@pytest.fixture(scope="module", params=["rows", "flat"])
+def hook_batches(request):
+    """Eight batches: one episode per row (``reset_at_each_iter=True``), or (``"flat"``) from a
+    collector that does not reset at each iteration: episodes span batches, the hooks' assemblers
+    join the fragments by trajectory id and step count."""
+    torch.manual_seed(0)
+    env = TransformedEnv(VectorPendulumEnv(num_envs=6, max_steps=10, seed=0), StepCounter())
+    policy = make_mlp_policy(env)
+    if request.param == "rows":
+        batches = _collect(env, policy, frames_per_batch=60, total_frames=60 * 8, reset_at_each_iter=True)
+    else:
+        batches = _collect(env, policy, frames_per_batch=6 * 7, total_frames=6 * 7 * 8)
+    assert "step_count" in batches[0].keys() and ("collector", "traj_ids") in batches[0].keys(True)
+    return policy, batches
+
+
+def _records(detector) -> list[str]:
+    # repr of every field: exact for floats (shortest round-trip repr), and nan equals nan
+    return [repr(dataclasses.asdict(r)) for r in detector.history]
+
+
+def _run_nsd(policy, batches, rename: bool) -> list[str]:
+    base = [p.detach().clone() for p in policy.parameters()]
+    noise = torch.Generator().manual_seed(1)
+    det = NonStationarityDetector(policy, window=2, activation=1, num_resamples=100, regime_lr=None)
+    if rename:
+        det.set_keys(action="my_a", sample_log_prob=("lp", "behaviour"), **HOOK_KEYS)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # few episodes per batch
+        for batch in batches:
+            with torch.no_grad():  # new parameters every iteration, the same in both runs
+                for p, b in zip(policy.parameters(), base):
+                    p.copy_(b + 0.05 * torch.randn(b.shape, generator=noise))
+            det.step(_renamed(batch) if rename else batch)
+    with torch.no_grad():
+        for p, b in zip(policy.parameters(), base):
+            p.copy_(b)
+    return _records(det)
+
+
+def test_nsd_detector_set_keys(hook_batches):
+    policy, batches = hook_batches
+    want = _run_nsd(policy, batches, rename=False)
+    assert _run_nsd(policy, batches, rename=True) == want
+    assert sum("'pvalue': None" not in r for r in want) >= 2  # tests ran: the oracle is not vacuous
+
+
+def test_nsd_detector_keys_reach_what_it_owns(hook_batches):
+    policy, _ = hook_batches
+    det = NonStationarityDetector(policy, action_key="my_a")  # the old constructor argument
+    assert det.action_key == "my_a" and det.tensor_keys.sample_log_prob == "action_log_prob"
+    det.set_keys(**HOOK_KEYS)
+    assert det.estimator.reward_key == ("next", "my_r") and det.estimator.mask_key == ("my", "mask")
+    assert det.assembler.done_key == ("next", "ends", "d") and det.assembler.traj_key == ("my", "traj")
+    assert {"my_a", ("next", "my_r"), ("my", "mask")} <= set(det.assembler.keys)
+    det.set_keys(reward=None)
+    assert det.estimator.reward_key == ("next", "reward")
+    with pytest.raises(ValueError, match="not an accepted tensordict key"):
+        det.set_keys(rewards="r")
+    with pytest.raises(ValueError, match="reward: 'r'.*set_keys"):
+        NonStationarityDetector(policy, estimator=PerDecisionISEstimator(reward_key=("next", "r")))
+    with pytest.raises(ValueError, match="sample_log_prob"):
+        NonStationarityDetector(policy, estimator=PerDecisionISEstimator(behaviour_log_prob_key="lp"))
+
+
+def test_streaming_detector_set_keys(hook_batches):
+    _, batches = hook_batches
+    runs = []
+    for rename in (False, True):
+        det = StreamingChangeDetector("page_hinkley", params={"threshold": 2.0, "min_instances": 2}, regime_lr=None,
+                                      rearm_after=1)
+        if rename:
+            det.set_keys(**HOOK_KEYS)
+            assert det.assembler.keys == [("next", "my_r"), ("next", "ends", "d"), ("my", "mask")]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            for batch in batches:
+                det.step(_renamed(batch) if rename else batch)
+        runs.append(_records(det))
+    assert runs[0] == runs[1]
+    assert sum("'value': None" not in r for r in runs[0]) >= 3
+    old = StreamingChangeDetector(reward_key=("next", "my_r"))  # the old constructor arguments
+    assert old.tensor_keys.reward == "my_r" and old.assembler.keys[0] == ("next", "my_r")

@@ -8,10 +8,13 @@ return, one-time warnings and the binding of the adaptation to the trainer's opt
 from __future__ import annotations
 
 import warnings
+from dataclasses import dataclass
 
 from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
 from torchrl.trainers import TrainerHookBase
 
+from .._keys import KeyedMixin, key_property
 from .._trajectories import episode_returns
 from .._validation import check_bool, check_choice, check_positive_int
 from ..estimators import EpisodeAssembler
@@ -32,16 +35,51 @@ CUT_ROWS_FIX = (
 """The two fixes for rows that a ``reset_at_each_iter=True`` collector cuts and resets."""
 
 
-class _EpisodeHook(TrainerHookBase):
+class _EpisodeHook(KeyedMixin, TrainerHookBase):
     """Episode assembly, mean return, warn-once and adaptation binding of a detection hook.
 
     A subclass calls :meth:`_init_episodes` in its constructor, sets ``adaptation`` and
     ``schedule`` (an :class:`~torchrl_nsd.detection.NSDSchedule` or
     :class:`~torchrl_nsd.detection.StreamingSchedule`, whose iteration, detections, history and
     activation it shows), and names itself in its messages with :attr:`_label`.
+
+    The entries read are renamed with :meth:`set_keys`, as in TorchRL's losses (``reward`` and
+    ``done`` are leaf names read under ``"next"``); the hook's
+    :class:`~torchrl_nsd.estimators.EpisodeAssembler` follows (:meth:`_keys_changed`). A subclass
+    extends :class:`_AcceptedKeys` with the entries it reads besides these, and lists in
+    :meth:`_kept_keys` the entries the assembled episodes keep.
     """
 
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys, set with ``set_keys(name=key)``.
+
+        Attributes:
+            reward (NestedKey): leaf name of the reward, read under ``"next"``. Defaults to ``"reward"``.
+            done (NestedKey): leaf name of the end-of-episode flag, read under ``"next"``.
+                Defaults to ``"done"``.
+            mask (NestedKey): validity mask of padded batches (optional in the batch). Defaults
+                to ``("collector", "mask")``.
+            traj_ids (NestedKey): trajectory ids written by TorchRL's collectors (optional).
+                Defaults to ``("collector", "traj_ids")``.
+            step_count (NestedKey): per-step counter, 0 at an episode's first step (optional).
+                Defaults to ``"step_count"``.
+        """
+
+        reward: NestedKey = "reward"
+        done: NestedKey = "done"
+        mask: NestedKey = ("collector", "mask")
+        traj_ids: NestedKey = ("collector", "traj_ids")
+        step_count: NestedKey = "step_count"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    _next_keys = frozenset({"reward", "done"})
     _label = "NSD-RL"
+
+    reward_key = key_property("reward", 'Full key of the reward, ``("next", tensor_keys.reward)``.')
+    done_key = key_property("done", 'Full key of the done flags, ``("next", tensor_keys.done)``.')
+    mask_key = key_property("mask", "Full key of the optional validity mask.")
 
     # -- views of the schedule -------------------------------------------------------
     @property
@@ -60,15 +98,26 @@ class _EpisodeHook(TrainerHookBase):
     def activation(self):
         return self.schedule.activation
 
-    def _init_episodes(self, *, keys, done_key, mask_key, layout, min_episodes, first_batch_starts_episodes) -> None:
+    def _init_episodes(self, *, layout, min_episodes, first_batch_starts_episodes) -> None:
         self.layout = check_choice("layout", layout, LAYOUTS)
         self.min_episodes = check_positive_int("min_episodes", min_episodes, minimum=2)
         self.assembler = EpisodeAssembler(
-            keys=keys, done_key=done_key, mask_key=mask_key,
             first_batch_starts_episodes=check_bool("first_batch_starts_episodes", first_batch_starts_episodes),
         )
+        self._keys_changed()
         self._warned: set[str] = set()
         self._cut_seen = False  # the assembler dropped episodes that a collector reset cut short
+
+    def _kept_keys(self) -> list:
+        """The entries the assembled episodes keep (the ones the hook reads)."""
+        return [self.reward_key, self.done_key, self.mask_key]
+
+    def _keys_changed(self) -> None:
+        """The assembler reads the hook's keys and keeps the entries of :meth:`_kept_keys`."""
+        assembler = self.__dict__.get("assembler")
+        if assembler is not None:
+            assembler.set_keys(**{n: getattr(self.tensor_keys, n) for n in ("done", "mask", "traj_ids", "step_count")})
+            assembler.keys = self._kept_keys()
 
     def episodes(self, batch: TensorDictBase) -> TensorDictBase:
         """``D_i``: the complete episodes of ``batch`` as an ``[n_episodes, T]`` TensorDict.
@@ -115,18 +164,18 @@ class _EpisodeHook(TrainerHookBase):
             return f"the collector cuts rows and resets their envs, whose fragments are dropped: {CUT_ROWS_FIX}"
         return "collect more episodes per batch (more envs, longer batches)"
 
-    def _episode_returns(self, episodes: TensorDictBase, reward_key, done_key, mask_key):
+    def _episode_returns(self, episodes: TensorDictBase):
         """The returns of complete ``episodes`` (a 1-D tensor; ``None`` without any), NaN/inf refused."""
         if not int(episodes.batch_size[0]):
             return None
         try:
-            return episode_returns(episodes, reward_key, done_key, mask_key)
+            return episode_returns(episodes, self.reward_key, self.done_key, self.mask_key)
         except ValueError as err:
             raise ValueError(f"{self._label} iteration {self.iteration}: {err}") from None
 
-    def _mean_return(self, episodes: TensorDictBase, reward_key, done_key, mask_key) -> float | None:
+    def _mean_return(self, episodes: TensorDictBase) -> float | None:
         """The mean return of complete ``episodes`` (``None`` without any), NaN/inf refused."""
-        returns = self._episode_returns(episodes, reward_key, done_key, mask_key)
+        returns = self._episode_returns(episodes)
         return None if returns is None else float(returns.mean(-1))
 
     def _warn_once(self, what: str, message: str, stacklevel: int = 3) -> None:

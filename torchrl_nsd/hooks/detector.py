@@ -42,11 +42,14 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
 
-from .._validation import check_key, check_positive_int, check_probability, check_seed
+from .._keys import key_property
+from .._validation import check_positive_int, check_probability, check_seed
 from ..adaptation import OptimizerReset
 from ..detection.change_tests import resolve_change_test
 from ..detection.policy_support import check_supported_policy
@@ -71,8 +74,6 @@ def _as_tensordict(value, batch_size) -> TensorDictBase:
     """
     if isinstance(value, TensorDictBase):
         return value
-    if batch_size is None:  # a state dict written before the batch size was saved
-        return TensorDict(value, batch_size=[]).auto_batch_size_(batch_dims=2)
     return TensorDict(value, batch_size=[int(s) for s in batch_size])
 
 
@@ -105,8 +106,11 @@ class NonStationarityDetector(_EpisodeHook):
         adaptation: the adaptation strategy (an object with ``on_arm(i)``, ``on_alarm(i)``,
             ``bind(optimizers, params)``); default :class:`~torchrl_nsd.adaptation.OptimizerReset`
             with ``regime_lr``/``adapt_lr``, on the policy's parameter groups.
-        estimator: the PDIS estimator (default keys: the actor's log-prob key, ``("next", "reward")``).
-        action_key: the action entry of the batch.
+        estimator: the PDIS estimator; default: one reading the hook's keys. One given must read
+            the hook's entries (behaviour log-probability, reward, done, mask), else it is refused;
+            :meth:`set_keys` renames the estimator's entries with the hook's.
+        action_key: the full key of the action entry, kept for compatibility: ``action_key="a"`` is
+            ``set_keys(action="a")``. ``None`` (the default) keeps ``"action"``.
         convergence_window: iterations compared by the ``"auto"`` activation rule.
         convergence_rtol: the mean return of the last ``convergence_window / 2``
             iterations must be within this relative distance of the previous half.
@@ -152,7 +156,38 @@ class NonStationarityDetector(_EpisodeHook):
         ['idle', 'store', 'store', 'test', 'test', 'store']
         >>> detector.optimizer is opt, opt.param_groups[0]["lr"]
         (True, 1e-05)
+
+        The entries read are renamed with :meth:`set_keys`, as in TorchRL's losses (``reward`` and
+        ``done`` are leaf names read under ``"next"``); the estimator and the episode assembler the
+        hook owns follow:
+
+        >>> detector.set_keys(reward="my_r", action="my_a")
+        >>> detector.reward_key, detector.estimator.reward_key, detector.action_key
+        (('next', 'my_r'), ('next', 'my_r'), 'my_a')
     """
+
+    @dataclass
+    class _AcceptedKeys(_EpisodeHook._AcceptedKeys):
+        """Configurable tensordict keys, set with ``set_keys(name=key)``.
+
+        Attributes:
+            reward, done, mask, traj_ids, step_count (NestedKey): as for every detection hook
+                (``reward`` and ``done`` are leaf names read under ``"next"``).
+            action (NestedKey): the actions taken. Defaults to ``"action"``.
+            sample_log_prob (NestedKey): the behaviour log-probability of each action; the
+                constructor sets it to where the policy writes it (its ``log_prob_key``).
+                Defaults to ``"action_log_prob"``.
+        """
+
+        action: NestedKey = "action"
+        sample_log_prob: NestedKey = "action_log_prob"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    _estimator_keys = ("sample_log_prob", "reward", "done", "mask")
+
+    action_key = key_property("action", "Full key of the actions.")
+    behaviour_log_prob_key = key_property("sample_log_prob", "Full key of the behaviour log-probability.")
 
     def __init__(
         self,
@@ -171,7 +206,7 @@ class NonStationarityDetector(_EpisodeHook):
         optimizer: torch.optim.Optimizer | Sequence[torch.optim.Optimizer] | None = None,
         adaptation=None,
         estimator: PerDecisionISEstimator | None = None,
-        action_key="action",
+        action_key=None,
         convergence_window: int = 20,
         convergence_rtol: float = 0.05,
         seed: int = 0,
@@ -195,11 +230,6 @@ class NonStationarityDetector(_EpisodeHook):
                 raise ValueError(f"on_detection entries must be callable, got {cb!r}")
         if estimator is not None and not isinstance(estimator, PerDecisionISEstimator):
             raise ValueError(f"estimator must be a PerDecisionISEstimator, got {type(estimator).__name__}")
-        if estimator is not None and estimator.behaviour_log_prob_key != lp_key:
-            raise ValueError(
-                f"the estimator reads the behaviour log-probability from {estimator.behaviour_log_prob_key!r}, "
-                f"but the policy writes it to {lp_key!r}"
-            )
         if adaptation is None:
             adaptation = OptimizerReset(regime_lr=regime_lr, adapt_lr=adapt_lr, params=list(policy.parameters()))
         elif not all(callable(getattr(adaptation, m, None)) for m in ("on_arm", "on_alarm")):
@@ -224,14 +254,22 @@ class NonStationarityDetector(_EpisodeHook):
         self.alpha = alpha
         self.num_resamples = check_positive_int("num_resamples", num_resamples)
         self.on_detection = list(on_detection)
-        if estimator is None:  # the behaviour log-prob is where the actor writes it
-            estimator = PerDecisionISEstimator(behaviour_log_prob_key=lp_key)
-        self.estimator = estimator
-        self.action_key = check_key("action_key", action_key)
+        self.set_keys(sample_log_prob=lp_key)  # the behaviour log-prob is where the actor writes it
+        self._set_full_keys(action=action_key)
+        if estimator is not None:
+            differ = [f"{name}: {getattr(estimator.tensor_keys, name)!r} (the hook's: {getattr(self.tensor_keys, name)!r})"
+                      for name in self._estimator_keys
+                      if getattr(estimator.tensor_keys, name) != getattr(self.tensor_keys, name)]
+            if differ:
+                raise ValueError(
+                    f"the estimator reads other entries than the hook ({'; '.join(differ)}; the behaviour "
+                    f"log-probability is where the policy writes it, {lp_key!r}): pass an estimator with the "
+                    "hook's keys, or none and rename the entries with NonStationarityDetector.set_keys()"
+                )
+        self.estimator = estimator if estimator is not None else PerDecisionISEstimator()
         self.generator = torch.Generator().manual_seed(int(check_seed("seed", seed)))
         self._init_episodes(
-            keys=self._snapshot_keys(), done_key=estimator.done_key, mask_key=estimator.mask_key, layout=layout,
-            min_episodes=min_episodes, first_batch_starts_episodes=first_batch_starts_episodes,
+            layout=layout, min_episodes=min_episodes, first_batch_starts_episodes=first_batch_starts_episodes,
         )
 
     # -- views of the schedule -------------------------------------------------------
@@ -253,17 +291,20 @@ class NonStationarityDetector(_EpisodeHook):
         self._register(trainer, name, list(self.policy.parameters()))
 
     # -- Algorithm 1 -----------------------------------------------------------------
-    def _snapshot_keys(self) -> list:
+    def _kept_keys(self) -> list:
         return list(self.policy.in_keys) + [
-            self.action_key,
-            self.estimator.behaviour_log_prob_key,
-            self.estimator.reward_key,
-            self.estimator.done_key,
-            self.estimator.mask_key,
+            self.action_key, self.behaviour_log_prob_key, self.reward_key, self.done_key, self.mask_key,
         ]
 
+    def _keys_changed(self) -> None:
+        """The estimator and the episode assembler read the hook's entries."""
+        estimator = self.__dict__.get("estimator")
+        if estimator is not None:
+            estimator.set_keys(**{name: getattr(self.tensor_keys, name) for name in self._estimator_keys})
+        super()._keys_changed()
+
     def _snapshot(self, batch: TensorDictBase) -> TensorDictBase:
-        return batch.select(*self._snapshot_keys(), strict=False).clone()
+        return batch.select(*self._kept_keys(), strict=False).clone()
 
     def _params(self) -> TensorDictBase:
         return TensorDict.from_module(self.policy).data
@@ -275,11 +316,10 @@ class NonStationarityDetector(_EpisodeHook):
         at ``"pre_steps_log"``). Returns the iteration's log dict (``nsd_m``, ``nsd_alarm``,
         ``nsd_pvalue``, ...).
         """
-        est = self.estimator
         d_i = self.episodes(batch)
         n = int(d_i.batch_size[0])
         # no complete episode: no mean return (the auto activation rule skips it)
-        mean = self._mean_return(d_i, est.reward_key, est.done_key, est.mask_key)
+        mean = self._mean_return(d_i)
 
         notes: list[tuple[str, str]] = []  # warnings, shown once the driver returns (pointing at the caller)
 
@@ -300,7 +340,7 @@ class NonStationarityDetector(_EpisodeHook):
                 ))
                 return [SkippedTest("too few complete episodes")]
             return [self.change_test(
-                self.policy, d_i, self._params(), ref_batch, ref_params, estimator=est,
+                self.policy, d_i, self._params(), ref_batch, ref_params, estimator=self.estimator,
                 alpha=self.alpha, num_resamples=self.num_resamples, generator=self.generator,
                 action_key=self.action_key,
             )]

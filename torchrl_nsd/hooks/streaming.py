@@ -27,7 +27,6 @@ from collections.abc import Callable, Sequence
 import torch
 from tensordict import TensorDictBase
 
-from .._validation import check_key
 from ..adaptation import OptimizerReset
 from ..detection.protocol import ScheduleDriver, ScheduleRecord, SkippedTest
 from ..detection.streaming import StreamingDetector
@@ -84,7 +83,9 @@ class StreamingChangeDetector(_EpisodeHook):
             standard error needs two).
         layout: ``"auto"`` (whole episodes of any collector batch) or ``"rows"`` (each row one
             trajectory from ``t = 0``).
-        reward_key, done_key, mask_key: the batch's entries.
+        reward_key, done_key, mask_key: full nested keys, kept for compatibility:
+            ``reward_key=("next", "r")`` is ``set_keys(reward="r")``. ``None`` (the default) keeps
+            the default entries (``tensor_keys``).
         first_batch_starts_episodes: see :class:`~torchrl_nsd.estimators.EpisodeAssembler`.
         on_detection: callables ``f(detector, iteration)`` run after each alarm.
         calibration_seed: the seed of the simulated streams of ``target_arl0``.
@@ -109,6 +110,13 @@ class StreamingChangeDetector(_EpisodeHook):
         ...     drift.step_clock()
         >>> det.detections, opt.param_groups[0]["lr"]
         ([10], 0.005)
+
+        The entries read are renamed with :meth:`set_keys` (``reward`` and ``done`` are leaf names
+        read under ``"next"``, as in TorchRL's losses); the episode assembler follows:
+
+        >>> det.set_keys(reward="my_r")
+        >>> det.reward_key, det.assembler.keys[0]
+        (('next', 'my_r'), ('next', 'my_r'))
     """
 
     _label = "StreamingChangeDetector"
@@ -130,9 +138,9 @@ class StreamingChangeDetector(_EpisodeHook):
         value_scale: float = 1.0,
         min_episodes: int = 2,
         layout: str = "auto",
-        reward_key=("next", "reward"),
-        done_key=("next", "done"),
-        mask_key=("collector", "mask"),
+        reward_key=None,
+        done_key=None,
+        mask_key=None,
         first_batch_starts_episodes: bool = True,
         on_detection: Sequence[Callable] = (),
         calibration_seed: int = 0,
@@ -155,12 +163,10 @@ class StreamingChangeDetector(_EpisodeHook):
         if optimizer is not None:
             adaptation.bind(optimizer, self._policy_params)
         self.on_detection = list(on_detection)
-        self.reward_key, self.done_key, self.mask_key = (
-            check_key("reward_key", reward_key), check_key("done_key", done_key), check_key("mask_key", mask_key))
         self._init_episodes(
-            keys=[self.reward_key, self.done_key, self.mask_key], done_key=self.done_key, mask_key=self.mask_key,
             layout=layout, min_episodes=min_episodes, first_batch_starts_episodes=first_batch_starts_episodes,
         )
+        self._set_full_keys(reward=reward_key, done=done_key, mask=mask_key)
 
     # -- views of the schedule (iteration, detections, history, activation: the base's) --
     @property
@@ -180,7 +186,7 @@ class StreamingChangeDetector(_EpisodeHook):
         ``"pre_steps_log"``). Returns the iteration's log dict (``streaming_alarm``,
         ``streaming_value`` when a value was fed, ``streaming_episodes``).
         """
-        returns = self._episode_returns(self.episodes(batch), self.reward_key, self.done_key, self.mask_key)
+        returns = self._episode_returns(self.episodes(batch))
         n = 0 if returns is None else int(returns.numel())
         if n < self.min_episodes:
             self._warn_once(
