@@ -486,12 +486,12 @@ class TestStaleClock:
 
         from torchrl.envs import TransformedEnv
 
-        from torchrl_nsd import make_policy
+        from torchrl_nsd import make_mlp_policy
         from torchrl_nsd.collectors import TensorRolloutCollector
         from torchrl_nsd.envs import DriftTransform, Step, VectorPendulumEnv
 
         drift = DriftTransform(Step(onset=2, magnitude=1.0), index=2, stale_after=30)
         env = TransformedEnv(VectorPendulumEnv(num_envs=2, max_steps=10, seed=0), drift)
-        collector = TensorRolloutCollector(env, make_policy(env), frames_per_batch=20, total_frames=80)
+        collector = TensorRolloutCollector(env, make_mlp_policy(env), frames_per_batch=20, total_frames=80)
         with pytest.warns(UserWarning, match="never moves"):
             list(collector)

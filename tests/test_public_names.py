@@ -28,7 +28,18 @@ def test_the_baselines_are_exported_next_to_nsd_rl():
 
 
 def test_the_former_factory_names_still_work():
-    # make_env / make_policy read as generic factories: renamed, the old names kept as aliases
-    assert torchrl_nsd.make_env is torchrl_nsd.make_task_env
-    assert torchrl_nsd.make_policy is torchrl_nsd.make_mlp_policy
-    assert "make_env" not in torchrl_nsd.__all__ and "make_policy" not in torchrl_nsd.__all__
+    # make_env / make_policy read as generic factories: renamed, the old names deprecated aliases
+    import pytest
+    import torch
+
+    with pytest.warns(DeprecationWarning, match="make_env is deprecated.*make_task_env"):
+        env = torchrl_nsd.make_env(torchrl_nsd.NSDConfig(num_envs=2))
+    assert type(env.base_env) is type(torchrl_nsd.make_task_env(torchrl_nsd.NSDConfig(num_envs=2)).base_env)
+    with pytest.warns(DeprecationWarning, match="make_policy is deprecated.*make_mlp_policy"):
+        torch.manual_seed(0)
+        old = torchrl_nsd.make_policy(env)
+    torch.manual_seed(0)
+    new = torchrl_nsd.make_mlp_policy(env)
+    assert all(torch.equal(a, b) for a, b in zip(old.parameters(), new.parameters(), strict=True))
+    for module in (torchrl_nsd, torchrl_nsd.engines, torchrl_nsd.engines.trainer):
+        assert "make_env" not in module.__all__ and "make_policy" not in module.__all__

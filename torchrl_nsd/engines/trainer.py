@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import os
+import warnings
 from dataclasses import dataclass, field
 
 import torch
@@ -42,7 +43,7 @@ from ..hooks.rng import RNGStateHook
 
 __all__ = [
     "NSDConfig", "attach_nsd", "baseline_lr_scheduler", "detection_fields", "detector_kwargs", "drift_schedule",
-    "make_detector", "make_env", "make_nsd_trainer", "make_policy", "schedule_kwargs",
+    "make_detector", "make_nsd_trainer", "schedule_kwargs",
 ]
 
 # Which consumer takes a setting, declared once on the field (``metadata={"detection": ...}``):
@@ -229,9 +230,19 @@ def make_mlp_policy(env: EnvBase, hidden=(32, 32), init_scale: float = 1.0) -> P
     )
 
 
+def _deprecated_alias(old: str, new):
+    """``old``, a former name of ``new``: calls it after a ``DeprecationWarning``."""
+    def alias(*args, **kwargs):
+        warnings.warn(f"{old} is deprecated and will be removed: use {new.__name__}", DeprecationWarning, stacklevel=2)
+        return new(*args, **kwargs)
+    alias.__name__ = alias.__qualname__ = old
+    alias.__doc__ = f"Deprecated name of :func:`{new.__name__}` (it reads as a generic factory)."
+    return alias
+
+
 # the former names, deprecated (they read as generic factories): kept so existing code runs
-make_env = make_task_env
-make_policy = make_mlp_policy
+make_env = _deprecated_alias("make_env", make_task_env)
+make_policy = _deprecated_alias("make_policy", make_mlp_policy)
 
 
 def _declared(cfg: NSDConfig, *groups: str) -> dict:
