@@ -144,3 +144,12 @@ def test_sweep_trains_a_family_as_one_tree_with_the_unshared_results(tmp_path):
             alone[run.scenario, run.algorithm] = SeedBatchedRunner(run.config, [0, 1]).run()
         want = alone[run.scenario, run.algorithm][run.seed]
         assert result.returns == want.returns and result.detections == want.detections, run.key
+
+
+def test_a_detection_change_parts_the_runs_at_the_earliest_activation():
+    # before ī nothing of the detection has acted; "auto" may arm at any iteration (ī counts as 0)
+    base = _cfg(activation=7, iterations=20)
+    assert base.earliest_activation == 7 and dataclasses.replace(base, activation="auto").earliest_activation == 0
+    assert branch_point(base, dataclasses.replace(base, alpha=0.1)) == 7
+    assert branch_point(base, dataclasses.replace(base, alpha=0.1, activation=4)) == 4
+    assert branch_point(base, dataclasses.replace(base, alpha=0.1, activation="auto")) == 0

@@ -29,7 +29,7 @@ from collections.abc import Sequence
 import torch
 
 from .result import RunResult
-from .seed_batched import FORK_DETECTION_FIELDS, FORK_DRIFT_FIELDS, SeedBatchedRunner, _activation
+from .seed_batched import FORK_DETECTION_FIELDS, FORK_DRIFT_FIELDS, SeedBatchedRunner
 from .trainer import NSDConfig, drift_schedule
 
 __all__ = ["branch_point", "run_branched"]
@@ -49,7 +49,7 @@ def branch_point(a: NSDConfig, b: NSDConfig) -> int:
         return 0
     point = min(a.iterations, b.iterations)
     if changed & FORK_DETECTION_FIELDS:
-        point = min(point, int(_activation(a)), int(_activation(b)))
+        point = min(point, a.earliest_activation, b.earliest_activation)
     t = torch.arange(point, device="cpu")  # the drift schedules live on the CPU
     differs = (drift_schedule(a)(t) != drift_schedule(b)(t)).nonzero()
     return int(differs[0, 0]) if len(differs) else point

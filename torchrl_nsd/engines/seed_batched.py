@@ -96,11 +96,6 @@ FORK_DETECTION_FIELDS = detection_fields()
 """What :meth:`SeedBatchedRunner.fork` may change before the activation ī: nothing of it has acted yet."""
 
 
-def _activation(cfg: NSDConfig) -> float:
-    """ī of ``cfg`` as a number (``"auto"``: 0, it may arm at any iteration)."""
-    return cfg.activation if isinstance(cfg.activation, int) else 0
-
-
 @dataclasses.dataclass(eq=False)
 class SeedState:
     """Everything one seed of a :class:`SeedBatchedRunner` owns: what it learns with, its random
@@ -316,7 +311,7 @@ class SeedBatchedRunner:
             raise ValueError(f"a fork may change only {sorted(FORK_DRIFT_FIELDS | FORK_DETECTION_FIELDS)}; "
                              f"it changes {sorted(changed - FORK_DRIFT_FIELDS - FORK_DETECTION_FIELDS)}")
         rebuild = bool(changed & FORK_DETECTION_FIELDS)
-        if rebuild and not self.iteration <= min(_activation(self.cfg), _activation(cfg)):
+        if rebuild and not self.iteration <= min(self.cfg.earliest_activation, cfg.earliest_activation):
             raise ValueError(f"the runner is at iteration {self.iteration}, past an activation: a fork may "
                              f"change the detection ({sorted(changed & FORK_DETECTION_FIELDS)}) only before it")
         if cfg.iterations < self.iteration:

@@ -151,6 +151,12 @@ class NSDConfig:
     def frames_per_batch(self) -> int:
         return self.num_envs * self.horizon
 
+    @property
+    def earliest_activation(self) -> int:
+        """ī as a number: the first iteration at which detection may act (``"auto"``: 0, it may
+        arm at any iteration). Before it, the detection settings have had no effect on a run."""
+        return self.activation if isinstance(self.activation, int) else 0
+
 
 def _check_config_fields(cfg: NSDConfig) -> None:
     """The checks of :class:`NSDConfig` beyond sizes and learning rates (ValueError).

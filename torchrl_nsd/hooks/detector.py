@@ -385,6 +385,6 @@ class NonStationarityDetector(_EpisodeHook):
     def load_state_dict(self, state_dict: dict) -> None:
         self._load_state_dict(
             state_dict,
-            lambda v: (_as_tensordict(v["batch"], v.get("batch_size")), _as_tensordict(v["params"], [])),
+            lambda v: (_as_tensordict(v["batch"], v["batch_size"]), _as_tensordict(v["params"], [])),
         )
         self.generator.set_state(state_dict["generator"])
