@@ -7,6 +7,7 @@ return, one-time warnings and the binding of the adaptation to the trainer's opt
 """
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from dataclasses import dataclass
 
@@ -51,26 +52,17 @@ class _EpisodeHook(KeyedMixin, TrainerHookBase):
     """
 
     @dataclass
-    class _AcceptedKeys:
+    class _AcceptedKeys(EpisodeAssembler._AcceptedKeys):
         """Configurable tensordict keys, set with ``set_keys(name=key)``.
 
         Attributes:
+            done, traj_ids, mask, step_count (NestedKey): the entries the episode assembler reads,
+                with its defaults (:class:`~torchrl_nsd.estimators.EpisodeAssembler`; ``done`` is a
+                leaf name read under ``"next"``).
             reward (NestedKey): leaf name of the reward, read under ``"next"``. Defaults to ``"reward"``.
-            done (NestedKey): leaf name of the end-of-episode flag, read under ``"next"``.
-                Defaults to ``"done"``.
-            mask (NestedKey): validity mask of padded batches (optional in the batch). Defaults
-                to ``("collector", "mask")``.
-            traj_ids (NestedKey): trajectory ids written by TorchRL's collectors (optional).
-                Defaults to ``("collector", "traj_ids")``.
-            step_count (NestedKey): per-step counter, 0 at an episode's first step (optional).
-                Defaults to ``"step_count"``.
         """
 
         reward: NestedKey = "reward"
-        done: NestedKey = "done"
-        mask: NestedKey = ("collector", "mask")
-        traj_ids: NestedKey = ("collector", "traj_ids")
-        step_count: NestedKey = "step_count"
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -116,7 +108,8 @@ class _EpisodeHook(KeyedMixin, TrainerHookBase):
         """The assembler reads the hook's keys and keeps the entries of :meth:`_kept_keys`."""
         assembler = self.__dict__.get("assembler")
         if assembler is not None:
-            assembler.set_keys(**{n: getattr(self.tensor_keys, n) for n in ("done", "mask", "traj_ids", "step_count")})
+            names = (f.name for f in dataclasses.fields(EpisodeAssembler._AcceptedKeys))
+            assembler.set_keys(**{name: getattr(self.tensor_keys, name) for name in names})
             assembler.keys = self._kept_keys()
 
     def episodes(self, batch: TensorDictBase) -> TensorDictBase:

@@ -171,8 +171,9 @@ class NonStationarityDetector(_EpisodeHook):
         """Configurable tensordict keys, set with ``set_keys(name=key)``.
 
         Attributes:
-            reward, done, mask, traj_ids, step_count (NestedKey): as for every detection hook
-                (``reward`` and ``done`` are leaf names read under ``"next"``).
+            done, traj_ids, mask, step_count, reward (NestedKey): as for every detection hook
+                (``reward`` and ``done`` are leaf names read under ``"next"``; the first four are
+                the :class:`~torchrl_nsd.estimators.EpisodeAssembler`'s).
             action (NestedKey): the actions taken. Defaults to ``"action"``.
             sample_log_prob (NestedKey): the behaviour log-probability of each action; the
                 constructor sets it to where the policy writes it (its ``log_prob_key``).
