@@ -24,7 +24,7 @@ per-call overhead. :class:`SeedBatchedRunner` trains ``S`` seeds of one
   path, built from the same :func:`~torchrl_nsd.engines.trainer.schedule_kwargs` and stepped by
   the same :class:`~torchrl_nsd.detection.protocol.ScheduleDriver`; the change tests of all
   seeds testing at an iteration are one call of
-  :func:`~torchrl_nsd.detection.batch_comparison.change_test_from_distributions`, with the bootstrap of each
+  :func:`~torchrl_nsd.detection.change_tests.nsd_rl.change_test_from_distributions`, with the bootstrap of each
   seed drawn from that seed's own generator.
 
 Each seed's objects (config, env, policy, Adam, generators, schedule, adaptation, returns) are
@@ -455,7 +455,7 @@ class SeedBatchedRunner:
                      generators: Sequence[torch.Generator] | None = None) -> list:
         """Te (Eq. 10) of each seed of ``testing`` between its rows of this iteration's ``batch``
         (collected with :attr:`params`) and a stored batch D_{i−k}, in one batched call of
-        :func:`~torchrl_nsd.detection.batch_comparison.change_test_from_distributions`.
+        :func:`~torchrl_nsd.detection.change_tests.nsd_rl.change_test_from_distributions`.
 
         Args:
             batch: this iteration's batch, detached (what observers receive).

@@ -153,7 +153,7 @@ class NSDConfig:
 
     @property
     def earliest_activation(self) -> int:
-        """ī as a number: the first iteration at which detection may act (``"auto"``: 0, it may
+        """The first iteration ī at which detection may act, as a number (``"auto"``: 0, it may
         arm at any iteration). Before it, the detection settings have had no effect on a run."""
         return self.activation if isinstance(self.activation, int) else 0
 
