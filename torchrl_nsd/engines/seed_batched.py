@@ -24,7 +24,7 @@ per-call overhead. :class:`SeedBatchedRunner` trains ``S`` seeds of one
   path, built from the same :func:`~torchrl_nsd.engines.trainer.schedule_kwargs` and stepped by
   the same :class:`~torchrl_nsd.detection.protocol.ScheduleDriver`; the change tests of all
   seeds testing at an iteration are one call of
-  :func:`~torchrl_nsd.detection.batch_comparison.change_test_from_distributions`, with the bootstrap of each
+  :func:`~torchrl_nsd.detection.change_tests.nsd_rl.change_test_from_distributions`, with the bootstrap of each
   seed drawn from that seed's own generator.
 
 Each seed's objects (config, env, policy, Adam, generators, schedule, adaptation, returns) are
@@ -94,11 +94,6 @@ FORK_DRIFT_FIELDS = frozenset({"iterations", "drift", "drift_onset", "drift_slop
 
 FORK_DETECTION_FIELDS = detection_fields()
 """What :meth:`SeedBatchedRunner.fork` may change before the activation ī: nothing of it has acted yet."""
-
-
-def _activation(cfg: NSDConfig) -> float:
-    """ī of ``cfg`` as a number (``"auto"``: 0, it may arm at any iteration)."""
-    return cfg.activation if isinstance(cfg.activation, int) else 0
 
 
 @dataclasses.dataclass(eq=False)
@@ -316,7 +311,7 @@ class SeedBatchedRunner:
             raise ValueError(f"a fork may change only {sorted(FORK_DRIFT_FIELDS | FORK_DETECTION_FIELDS)}; "
                              f"it changes {sorted(changed - FORK_DRIFT_FIELDS - FORK_DETECTION_FIELDS)}")
         rebuild = bool(changed & FORK_DETECTION_FIELDS)
-        if rebuild and not self.iteration <= min(_activation(self.cfg), _activation(cfg)):
+        if rebuild and not self.iteration <= min(self.cfg.earliest_activation, cfg.earliest_activation):
             raise ValueError(f"the runner is at iteration {self.iteration}, past an activation: a fork may "
                              f"change the detection ({sorted(changed & FORK_DETECTION_FIELDS)}) only before it")
         if cfg.iterations < self.iteration:
@@ -460,7 +455,7 @@ class SeedBatchedRunner:
                      generators: Sequence[torch.Generator] | None = None) -> list:
         """Te (Eq. 10) of each seed of ``testing`` between its rows of this iteration's ``batch``
         (collected with :attr:`params`) and a stored batch D_{i−k}, in one batched call of
-        :func:`~torchrl_nsd.detection.batch_comparison.change_test_from_distributions`.
+        :func:`~torchrl_nsd.detection.change_tests.nsd_rl.change_test_from_distributions`.
 
         Args:
             batch: this iteration's batch, detached (what observers receive).
