@@ -38,6 +38,7 @@ from tensordict import TensorDict
 from ..._trajectories import trajectory_returns
 from ...adaptation import ShrinkAndPerturb
 from ...detection.change_tests import returns_change_test
+from ...detection.protocol import ScheduleDriver
 from ...detection.schedule import NSDSchedule
 from ...detection.streaming_schedule import StreamingSchedule
 from ...engines.trainer import schedule_kwargs
@@ -52,22 +53,25 @@ BOOTSTRAP_SEED_OFFSET = 1 << 32
 (its own stream: the runner's generators are never drawn from, so training is unchanged)."""
 
 
-def batch_rows(batch: dict, j: int) -> TensorDict:
-    """Seed ``j``'s ``[N, T]`` trajectories of a runner batch in the layout of :func:`returns_change_test`."""
+def batch_rows(batch: TensorDict, j: int) -> TensorDict:
+    """Seed ``j``'s ``[N, T]`` trajectories of a runner batch in the layout of :func:`returns_change_test`
+    (rewards and dones ``[N, T]``, the mask)."""
     return TensorDict(
-        {"next": {"reward": batch["reward"][j], "done": batch["done"][j]}, "collector": {"mask": batch["mask"][j]}},
-        batch_size=batch["reward"].shape[1:],
+        {"next": {"reward": batch["next", "reward"][j].squeeze(-1), "done": batch["next", "done"][j].squeeze(-1)},
+         "collector": {"mask": batch["collector", "mask"][j]}},
+        batch_size=batch.batch_size[1:],
     )
 
 
-def batch_noise_scale(batch: dict) -> torch.Tensor:
+def batch_noise_scale(batch: TensorDict) -> torch.Tensor:
     """Per seed, the standard error of the batch's mean return: ``sd(returns over N) / sqrt(N)``.
 
     At the regime learning rate consecutive batches are i.i.d. draws of one policy, so this is
     the standard deviation of the per-iteration mean-return stream: the "measured scale" of
     the noise model the streaming detectors are calibrated on.
     """
-    per_traj = trajectory_returns(batch["reward"].to(torch.float64), batch["mask"])  # [S, N]
+    reward = batch["next", "reward"].squeeze(-1).to(torch.float64)
+    per_traj = trajectory_returns(reward, batch["collector", "mask"])  # [S, N]
     return per_traj.std(-1) / math.sqrt(per_traj.shape[-1])
 
 
@@ -75,10 +79,8 @@ def observer_schedules(runner, **overrides) -> list[NSDSchedule]:
     """One :class:`NSDSchedule` per seed with the runner's k, K, ī and re-arming (and ``overrides``),
     no callbacks, at the runner's iteration (an observer bound to a forked run sees the iterations
     from there)."""
-    schedules = [NSDSchedule(**{**schedule_kwargs(runner.cfg), **overrides}) for _ in range(runner.num_seeds)]
-    for sched in schedules:
-        sched.iteration = runner.iteration
-    return schedules
+    return [NSDSchedule(**{**schedule_kwargs(runner.cfg), **overrides}, first_iteration=runner.iteration)
+            for _ in range(runner.num_seeds)]
 
 
 class ReturnsTestObserver:
@@ -105,24 +107,15 @@ class ReturnsTestObserver:
         self.schedules = observer_schedules(runner)
         self.generators = [torch.Generator().manual_seed(s + BOOTSTRAP_SEED_OFFSET) for s in runner.seeds[: runner.num_seeds]]
 
-    def on_iteration(self, runner, batch: dict) -> None:
-        records, testing = [], []
-        for j, sched in enumerate(self.schedules):
-            rec = sched.begin_iteration(float(batch["returns"][j]))
-            if rec.role == "store":
-                sched.store(batch_rows(batch, j).clone())
-            elif rec.role == "test":
-                testing.append(j)
-            records.append(rec)
-        results = {}
-        if testing:
+    def on_iteration(self, runner, batch: TensorDict) -> None:
+        def test(testing, refs, _records):
             new = torch.stack([batch_rows(batch, j) for j in testing])
-            old = torch.stack([self.schedules[j].reference() for j in testing])
-            res = returns_change_test(new, old, alpha=self.alpha, num_resamples=self.num_resamples,
+            res = returns_change_test(new, torch.stack(refs), alpha=self.alpha, num_resamples=self.num_resamples,
                                       generator=[self.generators[j] for j in testing], method=self.method)
-            results = {j: res[q] for q, j in enumerate(testing)}
-        for j, (sched, rec) in enumerate(zip(self.schedules, records)):
-            sched.end_iteration(rec, results.get(j))
+            return [res[q] for q in range(len(testing))]
+
+        ScheduleDriver(self.schedules).step(runner.last_returns, payload=lambda j: batch_rows(batch, j).clone(),
+                                            test=test)
 
     def alarms(self) -> list[list[int]]:
         """Per seed, the alarm iterations."""
@@ -157,7 +150,7 @@ class StreamingObserver:
             raise ValueError("StreamingObserver needs a fixed activation iteration, not 'auto'")
         self.schedules = [
             StreamingSchedule(self.detector_cls, self.params, activation=cfg.activation, rearm_after=cfg.rearm_after,
-                              value_scale=self.value_scale)
+                              value_scale=self.value_scale, first_iteration=runner.iteration)
             for _ in range(runner.num_seeds)
         ]
 
@@ -166,10 +159,8 @@ class StreamingObserver:
         """Per seed, the values fed to its detectors."""
         return [[r.value for r in s.history if r.value is not None] for s in self.schedules]
 
-    def on_iteration(self, runner, batch: dict) -> None:
-        returns, scales = batch["returns"].tolist(), batch_noise_scale(batch).tolist()
-        for j, sched in enumerate(self.schedules):
-            sched.update(returns[j], noise_scale=scales[j])
+    def on_iteration(self, runner, batch: TensorDict) -> None:
+        ScheduleDriver(self.schedules).step(runner.last_returns, noise_scales=batch_noise_scale(batch).tolist())
 
     def alarms(self) -> list[list[int]]:
         """Per seed, the alarm iterations."""
@@ -187,7 +178,7 @@ class NoAdaptation:
                 raise ValueError("the adaptation arms need NSDConfig(detector=True)")
             sched.on_alarm = []
 
-    def on_iteration(self, runner, batch: dict) -> None:
+    def on_iteration(self, runner, batch: TensorDict) -> None:
         pass
 
 
@@ -216,7 +207,7 @@ class OracleReset:
         self.activation = cfg.activation
         self.rearm = {c + cfg.rearm_after for c in self.onsets} - set(self.onsets)
 
-    def on_iteration(self, runner, batch: dict) -> None:
+    def on_iteration(self, runner, batch: TensorDict) -> None:
         i = runner.iteration
         for adapt in runner.adaptations:
             if i in self.onsets:
@@ -244,14 +235,14 @@ class ShrinkPerturbArm:
 
     def bind(self, runner) -> None:
         NoAdaptation().bind(runner)
-        for j, sched in enumerate(runner.schedules):
-            adapt = ShrinkAndPerturb(runner.optimizers[j], shrink=self.shrink, noise=self.noise,
-                                     params=runner.policies[j].parameters(), regime_lr=runner.cfg.regime_lr,
-                                     seed=runner.seeds[j] + SHRINK_PERTURB_SEED_OFFSET)
-            sched.on_arm, sched.on_alarm = [adapt.on_arm], [adapt.on_alarm]
-            runner.adaptations[j] = adapt
+        for state in runner.states:
+            adapt = ShrinkAndPerturb(state.optimizer, shrink=self.shrink, noise=self.noise,
+                                     params=state.policy.parameters(), regime_lr=runner.cfg.regime_lr,
+                                     seed=state.config.seed + SHRINK_PERTURB_SEED_OFFSET)
+            state.schedule.on_arm, state.schedule.on_alarm = [adapt.on_arm], [adapt.on_alarm]
+            state.adaptation = adapt
 
-    def on_iteration(self, runner, batch: dict) -> None:
+    def on_iteration(self, runner, batch: TensorDict) -> None:
         pass
 
 
@@ -272,5 +263,5 @@ class EnvParameterSchedule:
     def bind(self, runner) -> None:
         self.drift.set_clock(runner.base, runner.iteration)
 
-    def on_iteration(self, runner, batch: dict) -> None:
+    def on_iteration(self, runner, batch: TensorDict) -> None:
         self.drift.set_clock(runner.base, runner.iteration + 1)
