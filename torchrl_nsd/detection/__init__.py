@@ -10,7 +10,10 @@ categorical: :func:`check_supported_policy`).
 from __future__ import annotations
 
 from .._trajectories import episode_returns
-from .change_tests import CHANGE_TESTS, ChangeTestResult, change_test, resolve_change_test, returns_change_test
+from .change_tests import (
+    CHANGE_TESTS, ChangeTestResult, ShortHorizonResult, ShortHorizonTest, change_test, resolve_change_test,
+    returns_change_test,
+)
 from .policy_support import (
     SquashingBijection,
     SupportedPolicy,
@@ -40,6 +43,8 @@ __all__ = [
     "Schedule",
     "ScheduleDriver",
     "ScheduleRecord",
+    "ShortHorizonResult",
+    "ShortHorizonTest",
     "SkippedTest",
     "SquashingBijection",
     "StreamingDetector",

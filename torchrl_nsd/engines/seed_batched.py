@@ -457,7 +457,7 @@ class SeedBatchedRunner:
         return batch[j : j + 1], params
 
     def change_tests(self, batch: TensorDict, testing: Sequence[int], refs: Sequence | None = None,
-                     generators: Sequence[torch.Generator] | None = None) -> list:
+                     generators: Sequence[torch.Generator] | None = None, test=None) -> list:
         """Te (Eq. 10) of each seed of ``testing`` between its rows of this iteration's ``batch``
         (collected with :attr:`params`) and a stored batch D_{i−k}, in one batched call of
         :func:`~torchrl_nsd.detection.change_test_from_distributions`.
@@ -470,6 +470,9 @@ class SeedBatchedRunner:
             generators: one bootstrap generator per testing seed (default: the seeds'
                 :attr:`SeedState.bootstrap`; an observer's own test passes its own, e.g. against a
                 fixed reference batch).
+            test: the test run on the evaluated distributions, with the signature of
+                :func:`~torchrl_nsd.detection.change_test_from_distributions` (default: that
+                function, NSD-RL's Te; e.g. :meth:`~torchrl_nsd.detection.ShortHorizonTest.from_distributions`).
 
         Returns:
             One result per testing seed, in order (``pvalue``, ``reject``, ``statistic``, ...).
@@ -488,7 +491,7 @@ class SeedBatchedRunner:
             on_old = (self._dist_params(new_params, old["observation"]), (old["loc"], old["scale"]))
         cfg, est = self.cfg, self.estimator
         keys = ["action", est.behaviour_log_prob_key, est.reward_key, est.done_key]
-        res = change_test_from_distributions(
+        res = (change_test_from_distributions if test is None else test)(
             "gaussian", on_new, on_old, new.select(*keys), old.select(*keys), estimator=est,
             alpha=cfg.alpha, num_resamples=cfg.num_resamples, generator=list(generators),
         )

@@ -4,7 +4,10 @@
   importance-sampling estimates (Eq. 5-7) of the return of one Rényi-optimal target policy π_μ
   (Eq. 14-24) from both batches, compared by the bootstrap test;
 * :func:`returns_change_test` (:mod:`.returns`): the baseline, the same two-sample test on the
-  batches' plain returns, with no importance sampling.
+  batches' plain returns, with no importance sampling;
+* :class:`ShortHorizonTest` (:mod:`.short_horizon`): NSD-RL's test on the return of the first H
+  steps from the start distribution (Guo, Thomas & Brunskill, NIPS 2017), H chosen per test so
+  that both batches keep an ESS floor: a test that keeps its sample while the policy learns.
 
 A detector runs, at its test iterations, a callable with the signature of :func:`change_test`::
 
@@ -13,10 +16,11 @@ A detector runs, at its test iterations, a callable with the signature of :func:
 
 :func:`resolve_change_test` gives it by name (a key of :data:`CHANGE_TESTS`): ``"nsd_rl"`` is
 :func:`change_test`; ``"returns"`` is :func:`returns_change_test` behind that signature (the
-policies and their parameters are ignored, the keys are the estimator's).
+policies and their parameters are ignored, the keys are the estimator's); ``"short_horizon"`` is
+``ShortHorizonTest()`` (its default grid and ESS floor).
 
 >>> resolve_change_test("nsd_rl") is change_test, sorted(CHANGE_TESTS)
-(True, ['nsd_rl', 'returns'])
+(True, ['nsd_rl', 'returns', 'short_horizon'])
 """
 from __future__ import annotations
 
@@ -24,11 +28,14 @@ from collections.abc import Callable
 
 from .nsd_rl import BatchedChangeTestResult, ChangeTestResult, change_test, change_test_from_distributions
 from .returns import returns_change_test
+from .short_horizon import ShortHorizonResult, ShortHorizonTest
 
 __all__ = [
     "CHANGE_TESTS",
     "BatchedChangeTestResult",
     "ChangeTestResult",
+    "ShortHorizonResult",
+    "ShortHorizonTest",
     "change_test",
     "change_test_from_distributions",
     "resolve_change_test",
@@ -51,7 +58,9 @@ def _returns_as_change_test(
     )
 
 
-CHANGE_TESTS: dict[str, Callable] = {"nsd_rl": change_test, "returns": _returns_as_change_test}
+CHANGE_TESTS: dict[str, Callable] = {
+    "nsd_rl": change_test, "returns": _returns_as_change_test, "short_horizon": ShortHorizonTest(),
+}
 """The named change tests."""
 
 

@@ -169,6 +169,32 @@ class BatchedChangeTestResult:
         )
 
 
+def target_log_prob(kind: str, p_new: tuple, p_old: tuple, td: TensorDictBase, estimator,
+                    action_key="action") -> torch.Tensor:
+    """``log π_μ(a_t | s_t)`` at every step of ``td``: steps 2–3 of :func:`change_test` on one batch.
+
+    π_μ is the Rényi-optimal target between the two policies whose distribution parameters on
+    the states of ``td`` are ``p_new`` and ``p_old`` (Eq. 14–15 per state for ``"gaussian"`` and,
+    on the base Gaussians, ``"squashed_gaussian"``; Eq. 22–24 for ``"categorical"``). Raises
+    ValueError when it is NaN or +inf at a valid step (a degenerate target scale).
+    """
+    if kind == "gaussian":  # Eq. 14–15, per state
+        target = optimal_target_gaussian(p_new[0], p_new[1], p_old[0], p_old[1])
+    elif kind == "squashed_gaussian":  # Eq. 14–15 on the base Gaussians of u = f^{-1}(a)
+        target = (*optimal_target_gaussian(p_new[0], p_new[1], p_old[0], p_old[1]), p_new[2])
+    else:  # Eq. 22–24
+        target = (optimal_target_categorical(p_new[0], p_old[0]),)
+    target_lp = _target_log_prob(kind, target, td.get(action_key))
+    # a finite sum means finite entries (NaN and inf propagate): then nothing to look at
+    if not bool(target_lp.sum().isfinite()) and _bad_valid_steps(target_lp, td, estimator):
+        raise ValueError(
+            "change_test: the target policy π_μ has NaN or +inf log-probabilities (a degenerate "
+            "target scale): the two compared policies are too far apart, too concentrated or "
+            "too wide for importance sampling"
+        )
+    return target_lp
+
+
 def change_test_from_distributions(
     kind: str,
     on_new: tuple[tuple[torch.Tensor, ...], tuple[torch.Tensor, ...]],
@@ -211,22 +237,8 @@ def change_test_from_distributions(
         check_same_bijection(*(params[2] for pair in (on_new, on_old) for params in pair))
     estimates, ess = [], []
     for td, (p_new, p_old) in ((batch_new, on_new), (batch_old, on_old)):
-        if kind == "gaussian":  # Eq. 14–15, per state
-            target = optimal_target_gaussian(p_new[0], p_new[1], p_old[0], p_old[1])
-        elif kind == "squashed_gaussian":  # Eq. 14–15 on the base Gaussians of u = f^{-1}(a)
-            target = (*optimal_target_gaussian(p_new[0], p_new[1], p_old[0], p_old[1]), p_new[2])
-        else:  # Eq. 22–24
-            target = (optimal_target_categorical(p_new[0], p_old[0]),)
         td = td.copy()
-        target_lp = _target_log_prob(kind, target, td.get(action_key))
-        # a finite sum means finite entries (NaN and inf propagate): then nothing to look at
-        if not bool(target_lp.sum().isfinite()) and _bad_valid_steps(target_lp, td, estimator):
-            raise ValueError(
-                "change_test: the target policy π_μ has NaN or +inf log-probabilities (a degenerate "
-                "target scale): the two compared policies are too far apart, too concentrated or "
-                "too wide for importance sampling"
-            )
-        td.set(estimator.target_log_prob_key, target_lp)
+        td.set(estimator.target_log_prob_key, target_log_prob(kind, p_new, p_old, td, estimator, action_key))
         out = estimator(td)
         pdis = out.get(estimator.out_key)
         if not bool(torch.isfinite(pdis).all()):

@@ -37,14 +37,14 @@ from tensordict import TensorDict
 
 from ..._trajectories import trajectory_returns
 from ...adaptation import ShrinkAndPerturb
-from ...detection.change_tests import returns_change_test
+from ...detection.change_tests import ShortHorizonTest, returns_change_test
 from ...detection.protocol import ScheduleDriver
 from ...detection.schedule import NSDSchedule
 from ...detection.streaming_schedule import StreamingSchedule
 from ...engines.trainer import schedule_kwargs
 
 __all__ = [
-    "EnvParameterSchedule", "NoAdaptation", "OracleReset", "ShrinkPerturbArm", "ReturnsTestObserver", "StreamingObserver", "batch_noise_scale",
+    "EnvParameterSchedule", "NoAdaptation", "OracleReset", "ShrinkPerturbArm", "ReturnsTestObserver", "ShortHorizonObserver", "StreamingObserver", "batch_noise_scale",
     "BOOTSTRAP_SEED_OFFSET",
 ]
 
@@ -116,6 +116,49 @@ class ReturnsTestObserver:
 
         ScheduleDriver(self.schedules).step(runner.last_returns, payload=lambda j: batch_rows(batch, j).clone(),
                                             test=test)
+
+    def alarms(self) -> list[list[int]]:
+        """Per seed, the alarm iterations."""
+        return [list(s.detections) for s in self.schedules]
+
+
+class ShortHorizonObserver:
+    """The short-horizon test (:class:`~torchrl_nsd.detection.ShortHorizonTest`) under NSD-RL's schedule.
+
+    Args:
+        test: the :class:`~torchrl_nsd.detection.ShortHorizonTest` (its H grid and ESS floor);
+            default ``ShortHorizonTest()``.
+        name: the detector's name in the results.
+        **overrides: schedule settings that replace the run's (e.g. ``threshold=``).
+
+    One :class:`NSDSchedule` per seed with the run's k, K, ī and re-arming, no callbacks; it
+    stores the runner's :meth:`~torchrl_nsd.engines.SeedBatchedRunner.payload` (the batch and the
+    parameters) and tests through :meth:`~torchrl_nsd.engines.SeedBatchedRunner.change_tests`
+    with ``test=`` this test, on the batches NSD-RL sees, with its own bootstrap streams (seeded
+    ``s + 2 * BOOTSTRAP_SEED_OFFSET``). :attr:`horizons` records, per seed, the H of each test.
+    """
+
+    def __init__(self, test=None, *, name: str = "short_horizon", **overrides):
+        self.test = ShortHorizonTest() if test is None else test
+        self.name, self.overrides = name, overrides
+        self.schedules: list[NSDSchedule] = []
+        self.horizons: list[dict[int, int]] = []
+
+    def bind(self, runner) -> None:
+        self.schedules = observer_schedules(runner, **self.overrides)
+        seeds = runner.seeds[: runner.num_seeds]
+        self.generators = [torch.Generator().manual_seed(s + 2 * BOOTSTRAP_SEED_OFFSET) for s in seeds]
+        self.horizons = [{} for _ in seeds]
+
+    def on_iteration(self, runner, batch: TensorDict) -> None:
+        def test(testing, refs, records):
+            res = runner.change_tests(batch, testing, refs, generators=[self.generators[j] for j in testing],
+                                      test=self.test.from_distributions)
+            for j, rec, r in zip(testing, records, res):
+                self.horizons[j][rec.iteration] = r.horizon
+            return res
+
+        ScheduleDriver(self.schedules).step(runner.last_returns, payload=lambda j: runner.payload(batch, j), test=test)
 
     def alarms(self) -> list[list[int]]:
         """Per seed, the alarm iterations."""
