@@ -26,11 +26,14 @@ states), never the rewards; it is still a choice on the same data, whose effect 
 measured in ``docs/benchmark/short_horizon.md`` against the fixed-H tests on the same batches.
 
 **Which rows.** A row counts at H when it starts an episode (every row does, in the library's
-``[N, T]`` layout) and either holds at least H valid steps or its episode ended inside it (its
-rewards after the end are 0, so its sum over its steps *is* its H-step return). A fragment
-that a batch cut before H steps is left out at that H; one cut after H steps counts, whether or
-not its episode completed. (A row cut by a collector that marks the cut ``done``, e.g.
-``set_truncated=True``, looks ended: keep H at most the rows' cut length.)
+``[N, T]`` layout) and at least H of its steps were *observed*: the steps its ``mask_key``
+(TorchRL's ``("collector", "mask")``) allows, all T without one. Steps after its episode ended
+are observed (they are the first-episode mask's padding, reward 0), so an episode that ended
+before H counts with its whole return, and a fragment that a batch cut after H steps counts
+whether or not its episode completed. A row is never selected by its content (its length, its
+end), only by its window, so the counted rows are distributed like any episode start.
+(A collector that marks its cuts ``done``, e.g. ``set_truncated=True``, ends the row there: keep
+H at most the rows' cut length, or the cut rows' returns are cut.)
 
 The blind spot: a change that acts only after step H is invisible to the test.
 
@@ -67,7 +70,6 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDictBase
 
-from ..._trajectories import valid_step_mask
 from ..._validation import check_positive_int, check_probability
 from ..bootstrap import bootstrap_mean_test
 from ..policy_support import check_same_bijection
@@ -166,16 +168,15 @@ class ShortHorizonTest:
         return [self._one(sides[0][e], sides[1][e], estimator, alpha, num_resamples, generator[e])
                 for e in range(count)]
 
-    def _rows(self, td: TensorDictBase, estimator) -> tuple[torch.Tensor, torch.Tensor]:
-        """Each row's number of valid steps and whether its episode ended inside it."""
-        valid = valid_step_mask(td, estimator.done_key, estimator.mask_key)
-        ended = (_squeezed(td, estimator.done_key).to(torch.bool) & valid).any(-1)
-        return valid.sum(-1), ended
+    def _window(self, td: TensorDictBase, estimator) -> torch.Tensor:
+        """Each row's observed steps: those its ``mask_key`` allows (all ``T`` without one)."""
+        if td.get(estimator.mask_key, None) is None:
+            return torch.full(td.batch_size[:1], td.shape[-1], device=td.device)
+        return _squeezed(td, estimator.mask_key).to(torch.bool).sum(-1)
 
-    def _at(self, td: TensorDictBase, rows: tuple, horizon: int, estimator):
+    def _at(self, td: TensorDictBase, window: torch.Tensor, horizon: int, estimator):
         """The counted rows at ``horizon``: their PDIS_H values, their ESS and their number."""
-        length, ended = rows
-        keep = (length >= horizon) | ended
+        keep = window >= horizon
         n = int(keep.sum())
         if n == 0:
             return None, 0.0, 0
@@ -186,7 +187,7 @@ class ShortHorizonTest:
     def _one(self, new: TensorDictBase, old: TensorDictBase, estimator, alpha, num_resamples, generator):
         longest = max(new.shape[-1], old.shape[-1])
         grid = sorted({min(h, longest) for h in self.horizons})
-        rows = (self._rows(new, estimator), self._rows(old, estimator))
+        rows = (self._window(new, estimator), self._window(old, estimator))
         chosen = None  # (horizon, (pdis, ess, n) of each side)
         for horizon in grid:
             at = (self._at(new, rows[0], horizon, estimator), self._at(old, rows[1], horizon, estimator))
