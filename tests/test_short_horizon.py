@@ -162,3 +162,49 @@ def test_registry_and_hook_path():
         detector.step(batch)
     tests = [r for r in detector.history if r.role == "test"]
     assert len(tests) == 2 and all(r.ess is not None and r.ess > 2 and not r.degenerate for r in tests)
+
+
+def test_assembler_gathers_the_episodes_that_start_in_a_batch():
+    from torchrl_nsd.estimators import EpisodeAssembler
+
+    def batch(ids, done):
+        return TensorDict({"x": torch.tensor(ids, dtype=torch.float32),
+                           "next": {"done": torch.tensor(done).unsqueeze(-1)}}, batch_size=[2, 4])
+
+    asm = EpisodeAssembler()
+    # env 0 ends an episode at t = 1 and starts one at t = 2; env 1 runs on
+    asm(batch([[0, 1, 2, 3], [10, 11, 12, 13]], [[False, True, False, False], [False] * 4]))
+    starts = asm.gather_starts()
+    assert starts["x"].tolist() == [[0, 1, 2, 3], [2, 3, 0, 0], [10, 11, 12, 13]]
+    assert starts["collector", "mask"].tolist() == [[True] * 4, [True, True, False, False], [True] * 4]
+    # next batch: both envs continue their episodes (not starts); env 0 starts a new one at t = 3
+    asm(batch([[4, 5, 6, 7], [14, 15, 16, 17]], [[False, False, True, False], [False] * 4]))
+    starts = asm.gather_starts()
+    assert starts["x"].tolist() == [[7]] and starts["collector", "mask"].tolist() == [[True]]
+
+
+def test_hook_starts_make_cut_rows_testable():
+    # reset_at_each_iter=True rows that the collector cuts before the episode ends: no complete
+    # episode, so the default sample skips every test; the episode starts are testable
+    from torchrl.collectors import Collector
+
+    def run(**kw):
+        torch.manual_seed(0)
+        env = VectorPendulumEnv(num_envs=8, max_steps=50, seed=0)
+        policy = make_policy(env)
+        det = NonStationarityDetector(policy, window=2, activation=0, num_resamples=50, regime_lr=None, **kw)
+        collector = Collector(env, policy, frames_per_batch=8 * 20, total_frames=8 * 20 * 4, reset_at_each_iter=True,
+                              auto_register_policy_transforms=False)
+        for b in collector:
+            det.step(b)
+        return [r for r in det.history if r.role == "test"]
+
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert all(r.skipped is not None or r.degenerate for r in run())
+        tests = run(test="short_horizon", sample="starts")
+    assert len(tests) == 2 and all(not r.degenerate and r.episodes == 8 for r in tests)
+    with pytest.raises(ValueError):
+        NonStationarityDetector(make_policy(VectorPendulumEnv(num_envs=2, max_steps=5)), sample="fragments")

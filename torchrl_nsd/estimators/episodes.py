@@ -165,6 +165,7 @@ class EpisodeAssembler(KeyedMixin):
         self.batches_seen = 0
         self.num_dropped = 0  # steps dropped: fragments of episodes whose start was not seen
         self.rows_are_episodes = False
+        self.gather_starts: Callable[[], TensorDictBase] | None = None  # see advance
         # the steps of the pending fragments, one after the other, and key -> (offset, length,
         # next expected step count or None) into it
         self._pool: TensorDictBase | None = None
@@ -236,6 +237,14 @@ class EpisodeAssembler(KeyedMixin):
         (what :meth:`__call__` returns). The gather copies every step of them: a caller that
         uses ``batch`` itself when :attr:`rows_are_episodes` is True (the detection hooks)
         skips that copy of the whole batch by not calling it.
+
+        It also sets :attr:`gather_starts`, a function of no argument that gathers the episodes
+        that *start* in ``batch``, complete or not, each from its first step to the end of its
+        row (``[n_starts, T_max]``, ``("collector", "mask")`` True on those steps; the steps after
+        an episode's done are the next episode's, which the first-episode mask of
+        :func:`~torchrl_nsd._trajectories.valid_step_mask` leaves out): every step of such a row
+        was collected in this batch, and its observed window does not depend on how the episode
+        goes (the sample of :class:`~torchrl_nsd.detection.ShortHorizonTest`).
         """
         if not isinstance(batch, TensorDictBase) or batch.batch_dims < 1:
             raise ValueError("expected a TensorDict with a time dimension (batch_size [..., T])")
@@ -247,6 +256,7 @@ class EpisodeAssembler(KeyedMixin):
         pool_size = 0 if self._pool is None else self._pool.numel()
         offset = pool_size  # current steps come after the pool in the gather source
         emitted, pending, orphans = [], {}, set()
+        started = []  # the episodes that start in this batch, each to the end of its row
         row_ok = [False] * rows  # the row is one whole episode from t = 0 (the legacy layout)
         row_top = [True] * rows
         for j, (f, l_) in enumerate(zip(seg["first"], seg["last"])):
@@ -267,6 +277,8 @@ class EpisodeAssembler(KeyedMixin):
                     orphans.add(key)
                 continue
             index = list(range(offset + f, offset + l_ + 1))
+            if kind == _START:
+                started.append(list(range(offset + f, offset + (r + 1) * length)))
             if kind == _CONTINUED:
                 start, size, _ = self._pending.pop(key)
                 index = list(range(start, start + size)) + index
@@ -286,6 +298,7 @@ class EpisodeAssembler(KeyedMixin):
         self._orphans = orphans
         self.batches_seen += 1
         self.rows_are_episodes = batch.batch_dims == 2 and rows > 0 and all(row_ok)
+        self.gather_starts = functools.partial(self._gather, source, started, device)
         return functools.partial(self._gather, source, emitted, device)
 
     def _gather(self, source: TensorDictBase, episodes: list[list[int]], device: torch.device) -> TensorDictBase:

@@ -46,7 +46,7 @@ from collections.abc import Callable, Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from .._validation import check_key, check_positive_int, check_probability, check_seed
+from .._validation import check_choice, check_key, check_positive_int, check_probability, check_seed
 from ..adaptation import OptimizerReset
 from ..detection.change_tests import resolve_change_test
 from ..detection.policy_support import check_supported_policy
@@ -55,7 +55,10 @@ from ..detection.schedule import NSDSchedule
 from ..estimators import PerDecisionISEstimator
 from ._episodes import LAYOUTS, _EpisodeHook
 
-__all__ = ["FEW_EPISODES", "LAYOUTS", "NonStationarityDetector"]
+__all__ = ["FEW_EPISODES", "LAYOUTS", "NonStationarityDetector", "SAMPLES"]
+
+SAMPLES = ("episodes", "starts")
+"""What a detector's ``D_i`` holds: the episodes that complete, or that start, in iteration i."""
 
 logger = logging.getLogger(__name__)
 
@@ -131,6 +134,13 @@ class NonStationarityDetector(_EpisodeHook):
         schedule: a ready-made :class:`~torchrl_nsd.detection.NSDSchedule` (then its window,
             threshold, activation, ... are used, and the arguments above that build one are
             ignored); the hook adds the adaptation's and ``on_detection``'s callbacks to it.
+        sample: what ``D_i`` holds (:data:`SAMPLES`): ``"episodes"`` (default: the episodes that
+            complete in the iteration) or ``"starts"``: the episodes that *start* in it, complete
+            or not, each up to the end of its row of the batch (every step collected by π_{θ_i};
+            see :attr:`~torchrl_nsd.estimators.EpisodeAssembler.gather_starts`). Only a test on
+            a horizon-H prefix reads fragments correctly: use it with ``test="short_horizon"``
+            (:class:`~torchrl_nsd.detection.ShortHorizonTest`). The mean return (logs, the
+            ``"auto"`` activation rule) stays that of the complete episodes.
 
     Examples:
         A plain loop (no ``Trainer``): collect, :meth:`step`, update.
@@ -182,6 +192,7 @@ class NonStationarityDetector(_EpisodeHook):
         reference: str = "previous",
         reference_lag: int = 1,
         schedule: NSDSchedule | None = None,
+        sample: str = "episodes",
     ) -> None:
         if not hasattr(policy, "get_dist"):
             raise ValueError("policy must be a probabilistic actor exposing get_dist(), e.g. ProbabilisticActor")
@@ -205,6 +216,7 @@ class NonStationarityDetector(_EpisodeHook):
         elif not all(callable(getattr(adaptation, m, None)) for m in ("on_arm", "on_alarm")):
             raise ValueError(f"adaptation must have on_arm(i) and on_alarm(i) methods, got {adaptation!r}")
         self.change_test = resolve_change_test(test)
+        self.sample = check_choice("sample", sample, SAMPLES)
         if schedule is None:
             schedule = NSDSchedule(
                 window=window, threshold=threshold, target_arl0=target_arl0, alpha=alpha,
@@ -277,9 +289,11 @@ class NonStationarityDetector(_EpisodeHook):
         """
         est = self.estimator
         d_i = self.episodes(batch)
-        n = int(d_i.batch_size[0])
         # no complete episode: no mean return (the auto activation rule skips it)
         mean = self._mean_return(d_i, est.reward_key, est.done_key, est.mask_key)
+        if self.sample == "starts" and self.layout != "rows":  # the episodes that start in the batch
+            d_i = self.assembler.gather_starts()
+        n = int(d_i.batch_size[0])
 
         notes: list[tuple[str, str]] = []  # warnings, shown once the driver returns (pointing at the caller)
 
