@@ -94,6 +94,21 @@ def _bad_valid_steps(target_lp: torch.Tensor, td: TensorDictBase, estimator) -> 
     return bool(((target_lp.isnan() | (target_lp == float("inf"))) & valid.reshape(target_lp.shape)).any())
 
 
+def evaluate_pair(policy, params_new, params_old, batch_new: TensorDictBase, batch_old: TensorDictBase):
+    """Step 1 of :func:`change_test`: both policies on the states of both batches.
+
+    Returns ``(kind, on_new, on_old)`` as :func:`change_test_from_distributions` reads them.
+    """
+    evaluated = []
+    for td in (batch_new, batch_old):
+        kind, p_new = _evaluate(policy, params_new, td)
+        kind_old, p_old = _evaluate(policy, params_old, td)
+        if kind_old != kind:
+            raise ValueError(f"change_test: the compared policies are of different kinds ({kind}, {kind_old})")
+        evaluated.append((p_new, p_old))
+    return kind, evaluated[0], evaluated[1]
+
+
 def change_test(
     policy,
     batch_new: TensorDictBase,
@@ -124,15 +139,9 @@ def change_test(
         generator: random generator of the bootstrap.
         action_key: where the actions are stored.
     """
-    evaluated = []
-    for td in (batch_new, batch_old):
-        kind, p_new = _evaluate(policy, params_new, td)
-        kind_old, p_old = _evaluate(policy, params_old, td)
-        if kind_old != kind:
-            raise ValueError(f"change_test: the compared policies are of different kinds ({kind}, {kind_old})")
-        evaluated.append((p_new, p_old))
+    kind, on_new, on_old = evaluate_pair(policy, params_new, params_old, batch_new, batch_old)
     res = change_test_from_distributions(
-        kind, evaluated[0], evaluated[1], batch_new, batch_old, estimator=estimator, alpha=alpha,
+        kind, on_new, on_old, batch_new, batch_old, estimator=estimator, alpha=alpha,
         num_resamples=num_resamples, generator=generator, action_key=action_key,
     )
     return ChangeTestResult(

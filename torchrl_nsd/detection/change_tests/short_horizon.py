@@ -73,7 +73,7 @@ from tensordict import TensorDictBase
 from ..._validation import check_positive_int, check_probability
 from ..bootstrap import bootstrap_mean_test
 from ..policy_support import check_same_bijection
-from .nsd_rl import ChangeTestResult, _evaluate, target_log_prob
+from .nsd_rl import ChangeTestResult, evaluate_pair, target_log_prob
 
 __all__ = ["DEFAULT_HORIZONS", "ShortHorizonResult", "ShortHorizonTest"]
 
@@ -129,14 +129,8 @@ class ShortHorizonTest:
     def __call__(self, policy, batch_new, params_new, batch_old, params_old, *, estimator, alpha: float = 0.05,
                  num_resamples: int = 1000, generator=None, action_key="action") -> ShortHorizonResult:
         """The test between two ``[N, T]`` batches and their policies' parameters (as :func:`change_test`)."""
-        evaluated = []
-        for td in (batch_new, batch_old):
-            kind, p_new = _evaluate(policy, params_new, td)
-            kind_old, p_old = _evaluate(policy, params_old, td)
-            if kind_old != kind:
-                raise ValueError(f"short-horizon test: the compared policies are of different kinds ({kind}, {kind_old})")
-            evaluated.append((p_new, p_old))
-        (res,) = self.from_distributions(kind, evaluated[0], evaluated[1], batch_new, batch_old, estimator=estimator,
+        kind, on_new, on_old = evaluate_pair(policy, params_new, params_old, batch_new, batch_old)
+        (res,) = self.from_distributions(kind, on_new, on_old, batch_new, batch_old, estimator=estimator,
                                          alpha=alpha, num_resamples=num_resamples, generator=generator,
                                          action_key=action_key)
         return res
