@@ -184,6 +184,19 @@ def main():
                            ("other", [v for k, v in fixed.items() if k in chosen and chosen[k] != h])):
             parts.append(f"{label} {len(sel)} tests {sum(sel) / len(sel) if sel else math.nan:.3f}")
         print(f"  H={h:3d}: " + ", ".join(parts))
+    # the ramp's signal: d = estimate_new − estimate_old of the tests of i* + k .. i* + 2k − 1 (D_i and
+    # D_{i−k} both in the ramp, a drift difference of k·e = 2 rad/s), drift run against control
+    lo, hi = onset + cfg.window, onset + 2 * cfg.window
+    print(f"\nthe ramp's signal, tests {lo}..{hi - 1}: shift = mean d(drift) − mean d(control), "
+          "sd = sd of d(control), n = tests that ran (drift/control)")
+    for d in dets:
+        def ds(scheds):
+            return [h.estimate_new - h.estimate_old for seed in records(scheds) for h in seed
+                    if lo <= h.iteration < hi and not h.degenerate and h.skipped is None]
+        dr, ct = ds(drift_all[d]), ds(ctrl_all[d])
+        if len(dr) > 1 and len(ct) > 1:
+            shift, sd = statistics.fmean(dr) - statistics.fmean(ct), statistics.stdev(ct)
+            print(f"  {d:9} n {len(dr):4d}/{len(ct):<4d} shift {shift:8.1f}  sd {sd:7.1f}  shift/sd {shift / sd:6.2f}")
     print(f"\nwall time {time.perf_counter() - t0:.0f} s")
 
 
