@@ -331,10 +331,10 @@ def change_test_categorical(device):
 @_case
 def change_test_policies(device):
     """change_test: the policies evaluated on both batches (a Gaussian and a one-hot categorical actor)."""
-    from torchrl_nsd import VectorPendulumEnv, make_policy
+    from torchrl_nsd import VectorPendulumEnv, make_mlp_policy
 
     torch.manual_seed(0)
-    gaussian = make_policy(VectorPendulumEnv(num_envs=2))
+    gaussian = make_mlp_policy(VectorPendulumEnv(num_envs=2))
     torch.manual_seed(1)
     categorical = ProbabilisticActor(TensorDictModule(nn.Linear(3, 3), in_keys=["observation"], out_keys=["logits"]),
                                      in_keys=["logits"], distribution_class=OneHotCategorical, return_log_prob=True)

@@ -17,7 +17,7 @@ from torchrl_nsd import (
     VectorPendulumEnv,
     arl0,
     expected_delay,
-    make_policy,
+    make_mlp_policy,
     make_nsd_trainer,
     threshold_for_arl0,
 )
@@ -181,7 +181,7 @@ def _hand_trainer(iterations=3, n=4, horizon=5):
     """A TorchRL Trainer built by hand, as a user would, with the detector appended."""
     torch.manual_seed(0)
     env = VectorPendulumEnv(num_envs=n, max_steps=horizon, seed=0)
-    policy = make_policy(env)
+    policy = make_mlp_policy(env)
     frames = n * horizon
     collector = Collector(env, policy, frames_per_batch=frames, total_frames=frames * iterations,
                           reset_at_each_iter=True, auto_register_policy_transforms=False)

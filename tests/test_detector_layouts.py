@@ -15,7 +15,7 @@ from torchrl.modules import MLP, IndependentNormal, ProbabilisticActor, ValueOpe
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from torchrl_nsd import NonStationarityDetector, VectorPendulumEnv, make_policy
+from torchrl_nsd import NonStationarityDetector, VectorPendulumEnv, make_mlp_policy
 from torchrl_nsd.envs import Constant, DriftTransform, Step
 from torchrl_nsd.estimators import EpisodeAssembler
 
@@ -181,7 +181,7 @@ class TestDetectorLayouts:
         def run(layout):
             torch.manual_seed(0)
             env = VectorPendulumEnv(num_envs=12, max_steps=10, seed=0)
-            policy = make_policy(env)
+            policy = make_mlp_policy(env)
             col = Collector(env, policy, frames_per_batch=120, total_frames=120 * 8, reset_at_each_iter=True,
                             auto_register_policy_transforms=False)
             return _run(_det(policy, window=2, activation=1, layout=layout), col)
@@ -193,7 +193,7 @@ class TestDetectorLayouts:
         torch.manual_seed(0)
         env = TransformedEnv(GymEnv("Pendulum-v1"), StepCounter(max_steps=20))
         env.set_seed(0)
-        policy = make_policy(env)
+        policy = make_mlp_policy(env)
         col = Collector(env, policy, frames_per_batch=100, total_frames=100 * 8, auto_register_policy_transforms=False)
         with pytest.warns(UserWarning, match="complete episodes"):
             tests = _run(_det(policy, window=2, activation=1), col)
@@ -204,7 +204,7 @@ class TestDetectorLayouts:
     def test_trajs_per_batch_collector(self):
         torch.manual_seed(0)
         env = VectorPendulumEnv(num_envs=4, max_steps=10, seed=0)
-        policy = make_policy(env)
+        policy = make_mlp_policy(env)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", FutureWarning)
             col = Collector(env, policy, frames_per_batch=40, trajs_per_batch=12, total_frames=12 * 10 * 6,
@@ -216,7 +216,7 @@ class TestDetectorLayouts:
         # 2 envs, 30-step episodes, 16-step batches: 0 or 2 episodes complete per batch
         torch.manual_seed(0)
         env = VectorPendulumEnv(num_envs=2, max_steps=30, seed=0)
-        policy = make_policy(env)
+        policy = make_mlp_policy(env)
         col = Collector(env, policy, frames_per_batch=32, total_frames=32 * 14, auto_register_policy_transforms=False)
         det = _det(policy, window=2, activation=0, threshold=1, min_episodes=3)
         with pytest.warns(UserWarning, match="skipped"):
@@ -228,7 +228,7 @@ class TestDetectorLayouts:
         def batches():
             torch.manual_seed(0)
             env = VectorPendulumEnv(num_envs=16, max_steps=12, seed=0)
-            policy = make_policy(env)
+            policy = make_mlp_policy(env)
             col = Collector(env, policy, frames_per_batch=16 * 5, total_frames=16 * 5 * 12,
                             auto_register_policy_transforms=False)
             return policy, list(col)
@@ -261,7 +261,7 @@ def _ppo(iterations, *, drift=None, in_keys=("reward",), layout="auto", seed=0, 
     base = _DesyncedPendulum(num_envs=64, max_steps=100, seed=seed)
     clock = DriftTransform(Constant(0.0) if drift is None else drift, in_keys=list(in_keys))
     env = TransformedEnv(base, clock)
-    actor = make_policy(base)
+    actor = make_mlp_policy(base)
     critic = ValueOperator(MLP(in_features=3, out_features=1, num_cells=[32], activation_class=nn.Tanh),
                            in_keys=["observation"])
     gae = GAE(gamma=0.99, lmbda=0.95, value_network=critic)

@@ -5,14 +5,14 @@ import pytest
 import torch
 from torchrl.collectors import Collector
 
-from torchrl_nsd import NonStationarityDetector, VectorPendulumEnv, make_policy
+from torchrl_nsd import NonStationarityDetector, VectorPendulumEnv, make_mlp_policy
 from torchrl_nsd.detection import change_test, returns_change_test
 
 
 def _batches(n=3):
     torch.manual_seed(0)
     env = VectorPendulumEnv(num_envs=8, max_steps=15, seed=0)
-    policy = make_policy(env)
+    policy = make_mlp_policy(env)
     collector = Collector(env, policy, frames_per_batch=120, total_frames=120 * n, reset_at_each_iter=True,
                           auto_register_policy_transforms=False)
     batches = [b.clone() for b in collector]

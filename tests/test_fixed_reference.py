@@ -9,7 +9,7 @@ import torch
 from torchrl.envs import TransformedEnv
 
 import torchrl_nsd
-from torchrl_nsd import NonStationarityDetector, NSDConfig, VectorPendulumEnv, make_policy
+from torchrl_nsd import NonStationarityDetector, NSDConfig, VectorPendulumEnv, make_mlp_policy
 from torchrl_nsd.collectors import TensorRolloutCollector
 from torchrl_nsd.detection import NSDSchedule
 from torchrl_nsd.engines import SeedBatchedRunner
@@ -180,7 +180,7 @@ def velocity_step_batches():
     torch.manual_seed(0)
     drift = DriftTransform(Step(onset=ACTIVATION, magnitude=8.0), index=2)
     env = TransformedEnv(VectorPendulumEnv(num_envs=32, max_steps=100, seed=0), drift)
-    policy = make_policy(env, init_scale=0.1)
+    policy = make_mlp_policy(env, init_scale=0.1)
     with torch.no_grad():
         lin = [m for m in policy.modules() if isinstance(m, torch.nn.Linear)]
         for m in lin:

@@ -11,7 +11,7 @@ from torchrl.envs import GymEnv, SerialEnv
 from torchrl.record.loggers import CSVLogger
 from torchrl.trainers import DefaultOptimizationStepper, Trainer
 
-from torchrl_nsd import GPOMDPLoss, NSDConfig, attach_nsd, make_nsd_trainer, make_policy
+from torchrl_nsd import GPOMDPLoss, NSDConfig, attach_nsd, make_nsd_trainer, make_mlp_policy
 from torchrl_nsd.engines.trainer import baseline_lr_scheduler
 
 SMALL = dict(num_envs=4, horizon=10, progress_bar=False, num_resamples=50)
@@ -54,7 +54,7 @@ def test_attach_nsd_on_cartpole_keeps_the_users_learning_rate():
     torch.manual_seed(0)
     env = SerialEnv(6, lambda: GymEnv("CartPole-v1"))
     env.set_seed(0)
-    policy = make_policy(env)
+    policy = make_mlp_policy(env)
     loss = GPOMDPLoss(policy, baseline=None)
     opt = torch.optim.Adam(loss.parameters(), lr=0.01)
     frames = 6 * 30

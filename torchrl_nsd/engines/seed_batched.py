@@ -9,7 +9,7 @@ per-call overhead. :class:`SeedBatchedRunner` trains ``S`` seeds of one
   ``dynamics`` (:class:`~torchrl_nsd.envs.pendulum.VectorControlEnv`), with the drift of the
   config's own :class:`~torchrl_nsd.envs.DriftTransform` (Eq. 28–29) at the iteration clock;
   the initial states of seed ``s`` come from seed ``s``'s env generator.
-* **policy**: the actor of :func:`~torchrl_nsd.make_policy` (32-32 tanh MLP,
+* **policy**: the actor of :func:`~torchrl_nsd.make_mlp_policy` (32-32 tanh MLP,
   state-independent scale), one parameter set per seed, evaluated with
   :func:`torch.func.vmap` over the stacked parameters (:func:`torch.func.functional_call`).
   Seed ``s`` starts from the parameters the one-run :func:`make_nsd_trainer` builds for it.
@@ -24,7 +24,7 @@ per-call overhead. :class:`SeedBatchedRunner` trains ``S`` seeds of one
   path, built from the same :func:`~torchrl_nsd.engines.trainer.schedule_kwargs` and stepped by
   the same :class:`~torchrl_nsd.detection.protocol.ScheduleDriver`; the change tests of all
   seeds testing at an iteration are one call of
-  :func:`~torchrl_nsd.detection.change_test_from_distributions`, with the bootstrap of each
+  :func:`~torchrl_nsd.detection.batch_comparison.change_test_from_distributions`, with the bootstrap of each
   seed drawn from that seed's own generator.
 
 Each seed's objects (config, env, policy, Adam, generators, schedule, adaptation, returns) are
@@ -81,7 +81,7 @@ from ..objectives.gpomdp import gpomdp_surrogate
 from ._stacked import stacked_forward, stacked_module
 from .result import RunResult
 from .trainer import (
-    NSDConfig, baseline_lr_scheduler, detection_fields, drift_schedule, make_env, make_policy, schedule_kwargs,
+    NSDConfig, baseline_lr_scheduler, detection_fields, drift_schedule, make_mlp_policy, make_task_env, schedule_kwargs,
 )
 
 __all__ = ["SeedBatchedRunner"]
@@ -108,8 +108,8 @@ class SeedState:
 
     Attributes:
         config: the runner's :class:`~torchrl_nsd.NSDConfig` with this seed.
-        env: the seed's env (:func:`~torchrl_nsd.make_env`); its generator draws the initial states.
-        policy: the seed's actor (:func:`~torchrl_nsd.make_policy`).
+        env: the seed's env (:func:`~torchrl_nsd.make_task_env`); its generator draws the initial states.
+        policy: the seed's actor (:func:`~torchrl_nsd.make_mlp_policy`).
         net: the ``nn.Module`` inside ``policy`` mapping the observation to ``(loc, scale)``
             (its parameters are the policy's).
         optimizer: the seed's :class:`torch.optim.Adam`.
@@ -216,10 +216,10 @@ class SeedBatchedRunner:
             for s in seeds:  # the construction order of make_nsd_trainer, seed by seed
                 c = dataclasses.replace(cfg, seed=s, progress_bar=False)
                 torch.manual_seed(c.seed)
-                env = make_env(c)
+                env = make_task_env(c)
                 # initialised on the CPU from the seed's stream, then moved: a seed starts from the
                 # same parameters on every device
-                policy = make_policy(env, c.hidden, c.init_scale).to(self.device)
+                policy = make_mlp_policy(env, c.hidden, c.init_scale).to(self.device)
                 # foreach: the per-tensor update of the default CPU path (the same numbers,
                 # checked bitwise) with the seed's tensors in one call per operation
                 opt = torch.optim.Adam(policy.parameters(), lr=c.lr, betas=tuple(c.betas), foreach=True)
@@ -460,7 +460,7 @@ class SeedBatchedRunner:
                      generators: Sequence[torch.Generator] | None = None, test=None) -> list:
         """Te (Eq. 10) of each seed of ``testing`` between its rows of this iteration's ``batch``
         (collected with :attr:`params`) and a stored batch D_{i−k}, in one batched call of
-        :func:`~torchrl_nsd.detection.change_test_from_distributions`.
+        :func:`~torchrl_nsd.detection.batch_comparison.change_test_from_distributions`.
 
         Args:
             batch: this iteration's batch, detached (what observers receive).

@@ -147,11 +147,11 @@ class NonStationarityDetector(_EpisodeHook):
 
         >>> import torch
         >>> from torchrl.collectors import Collector
-        >>> from torchrl_nsd import NonStationarityDetector, VectorPendulumEnv, make_policy
+        >>> from torchrl_nsd import NonStationarityDetector, VectorPendulumEnv, make_mlp_policy
         >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
         <torch._C.Generator object at ...>
         >>> env = VectorPendulumEnv(num_envs=8, max_steps=20, seed=0)
-        >>> policy = make_policy(env)
+        >>> policy = make_mlp_policy(env)
         >>> opt = torch.optim.Adam(policy.parameters(), lr=5e-3)
         >>> detector = NonStationarityDetector(policy, window=2, activation=1, num_resamples=200, optimizer=opt)
         >>> collector = Collector(env, policy, frames_per_batch=160, total_frames=160 * 6,
@@ -331,7 +331,7 @@ class NonStationarityDetector(_EpisodeHook):
         return [(
             "few", f"NSD-RL iteration {self.iteration}: the batch holds {n} complete episodes (fewer "
             f"than {FEW_EPISODES}): a change test's effective sample size is at most that, so it has "
-            "little power; collect more episodes per batch (more envs, longer batches)",
+            f"little power; {self._more_episodes_advice()}",
         )]
 
     __call__ = step

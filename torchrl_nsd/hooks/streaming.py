@@ -93,12 +93,12 @@ class StreamingChangeDetector(_EpisodeHook):
         >>> import torch
         >>> from torchrl.collectors import Collector
         >>> from torchrl.envs import TransformedEnv
-        >>> from torchrl_nsd import DriftTransform, Step, StreamingChangeDetector, VectorPendulumEnv, make_policy
+        >>> from torchrl_nsd import DriftTransform, Step, StreamingChangeDetector, VectorPendulumEnv, make_mlp_policy
         >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
         <torch._C.Generator object at ...>
         >>> drift = DriftTransform(Step(onset=8, magnitude=-5.0), in_keys=["reward"])
         >>> env = TransformedEnv(VectorPendulumEnv(num_envs=16, max_steps=20, seed=0), drift)
-        >>> policy = make_policy(env)
+        >>> policy = make_mlp_policy(env)
         >>> opt = torch.optim.Adam(policy.parameters(), lr=5e-3)
         >>> det = StreamingChangeDetector("page_hinkley", params={"threshold": 20.0, "min_instances": 3},
         ...                               activation=2, rearm_after=10, optimizer=opt)
