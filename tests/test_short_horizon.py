@@ -121,7 +121,8 @@ def _mc(reps, *, reward_shift=0.0, n=50, t=20):
     gens = [torch.Generator().manual_seed(r) for r in range(reps)]
     res = ShortHorizonTest(horizons=(5, 10, 20)).from_distributions(
         "gaussian", stack("new"), stack("old"), new, old, estimator=EST, num_resamples=200, generator=gens)
-    plain = returns_change_test(new, old, num_resamples=200, generator=[torch.Generator().manual_seed(r) for r in range(reps)])
+    plain = returns_change_test(new, old, num_resamples=200,
+                                generator=[torch.Generator().manual_seed(r) for r in range(reps)])
     return res, plain
 
 

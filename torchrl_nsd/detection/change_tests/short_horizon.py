@@ -10,7 +10,8 @@ divergences, so it grows linearly with the horizon. :class:`ShortHorizonTest` te
 covariance testing for long horizon off-policy policy evaluation", NIPS 2017, whose point is that
 the truncated estimand's IS variance shrinks with H):
 
-    J_H(π_μ) = E_{π_μ}[ Σ_{t<H} r_t ],  Ĵ_H = (1/n) Σ_j Σ_{t<H} (Π_{t'≤t} π_μ(a_{j,t'}|s_{j,t'}) / π_b(a_{j,t'}|s_{j,t'})) r_{j,t}
+    J_H(π_μ) = E_{π_μ}[ Σ_{t<H} r_t ],
+    Ĵ_H = (1/n) Σ_j Σ_{t<H} (Π_{t'≤t} π_μ(a_{j,t'}|s_{j,t'}) / π_b(a_{j,t'}|s_{j,t'})) r_{j,t}
 
 (PDIS of Eq. 5–7 truncated at H). The start distribution is the environment's, the same for every
 policy, so under H0 (no change) both estimates are unbiased for the same ``J_H(π_μ)`` whatever
@@ -19,11 +20,13 @@ state is NSD-RL's Rényi-optimal target (Eq. 14–24), as in
 :func:`~torchrl_nsd.detection.change_test`.
 
 **Which H.** Each test picks H from a grid (``horizons``) on its own two batches: the largest H
-whose Kish effective sample sizes ``ESS_H = (Σw)² / Σw²`` of the H-step weights
-``w_j = Π_{t<H} π_μ/π_b`` keep ``min(ESS_H(D_i)/n_i, ESS_H(D_{i−k})/n_{i−k}) ≥ min_ess_ratio``;
-if no H of the grid does, the smallest. The rule reads only the log-ratios (actions and
+such that it and every shorter H of the grid keep the Kish effective sample sizes
+``ESS_H = (Σw)² / Σw²`` of the H-step weights ``w_j = Π_{t<H} π_μ/π_b`` at
+``min(ESS_H(D_i)/n_i, ESS_H(D_{i−k})/n_{i−k}) ≥ min_ess_ratio`` (n: the rows counted at H);
+if the smallest H does not, the smallest (an H with fewer than 2 rows on a side is passed over). The rule reads only the log-ratios (actions and
 states), never the rewards; it is still a choice on the same data, whose effect on the size is
-measured in ``docs/benchmark/short_horizon.md`` against the fixed-H tests on the same batches.
+measured against the fixed-H tests on the same batches (the repository's
+``docs/benchmark/short_horizon.md``: 4.2 ± 0.5 % at α = 0.05 over 1439 tests while G(PO)MDP learns).
 
 **Which rows.** A row counts at H when it starts an episode (every row does, in the library's
 ``[N, T]`` layout) and at least H of its steps were *observed*: the steps its ``mask_key``
