@@ -7,6 +7,9 @@
   batches' plain returns, with no importance sampling;
 * :func:`sentinel_change_test` (:mod:`.sentinel`): that test on the *sentinel* episodes only,
   the rows a policy frozen at arming acted in (exact size while the learner learns).
+* :class:`ShortHorizonTest` (:mod:`.short_horizon`): NSD-RL's test on the return of the first H
+  steps from the start distribution (Guo, Thomas & Brunskill, NIPS 2017), H chosen per test so
+  that both batches keep an ESS floor: a test that keeps its sample while the policy learns.
 
 A detector runs, at its test iterations, a callable with the signature of :func:`change_test`::
 
@@ -16,10 +19,11 @@ A detector runs, at its test iterations, a callable with the signature of :func:
 :func:`resolve_change_test` gives it by name (a key of :data:`CHANGE_TESTS`): ``"nsd_rl"`` is
 :func:`change_test`; ``"returns"`` is :func:`returns_change_test` behind that signature (the
 policies and their parameters are ignored, the keys are the estimator's); ``"sentinel"`` is
-:func:`sentinel_test` (the same on the rows flagged under :data:`SENTINEL_KEY`).
+:func:`sentinel_test` (the same on the rows flagged under :data:`SENTINEL_KEY`); ``"short_horizon"`` is
+``ShortHorizonTest()`` (its default grid and ESS floor).
 
 >>> resolve_change_test("nsd_rl") is change_test, sorted(CHANGE_TESTS)
-(True, ['nsd_rl', 'returns', 'sentinel'])
+(True, ['nsd_rl', 'returns', 'sentinel', 'short_horizon'])
 """
 from __future__ import annotations
 
@@ -28,12 +32,15 @@ from collections.abc import Callable
 from .nsd_rl import BatchedChangeTestResult, ChangeTestResult, change_test, change_test_from_distributions
 from .returns import returns_change_test
 from .sentinel import SENTINEL_KEY, sentinel_change_test, sentinel_returns, sentinel_rows, sentinel_test
+from .short_horizon import ShortHorizonResult, ShortHorizonTest
 
 __all__ = [
     "BatchedChangeTestResult",
     "CHANGE_TESTS",
     "ChangeTestResult",
     "SENTINEL_KEY",
+    "ShortHorizonResult",
+    "ShortHorizonTest",
     "change_test",
     "change_test_from_distributions",
     "resolve_change_test",
@@ -62,6 +69,7 @@ def _returns_as_change_test(
 
 CHANGE_TESTS: dict[str, Callable] = {
     "nsd_rl": change_test, "returns": _returns_as_change_test, "sentinel": sentinel_test,
+    "short_horizon": ShortHorizonTest(),
 }
 """The named change tests."""
 
