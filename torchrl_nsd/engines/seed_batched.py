@@ -466,7 +466,7 @@ class SeedBatchedRunner:
                 :attr:`SeedState.bootstrap`; an observer's own test passes its own, e.g. against a
                 fixed reference batch).
             test: the test run on the evaluated distributions, with the signature of
-                :func:`~torchrl_nsd.detection.change_test_from_distributions` (default: that
+                :func:`~torchrl_nsd.detection.change_tests.nsd_rl.change_test_from_distributions` (default: that
                 function, NSD-RL's Te; e.g. :meth:`~torchrl_nsd.detection.ShortHorizonTest.from_distributions`).
 
         Returns:
