@@ -143,7 +143,7 @@ class ShortHorizonTest:
                            action_key="action") -> list[ShortHorizonResult]:
         """The test of each leading element of ``[..., N, T]`` batches, from the policies' distributions.
 
-        The arguments are those of :func:`~torchrl_nsd.detection.change_test_from_distributions`.
+        The arguments are those of :func:`~torchrl_nsd.detection.change_tests.nsd_rl.change_test_from_distributions`.
         Returns one :class:`ShortHorizonResult` per leading element (flat order); each element
         chooses its own H, and draws its bootstrap from its generator (one per element, or one
         shared).
