@@ -5,6 +5,16 @@ import pytest
 import torch
 
 
+def pytest_collection_finish(session):
+    """The tutorials' execution test is selected: start the notebooks in the background now
+    (``tests/test_tutorials.py``), so that they run beside the rest of the suite."""
+    paths = [item.callspec.params["path"] for item in session.items
+             if item.originalname == "test_notebook_executes_and_renders_figures"]
+    if paths:
+        item = next(i for i in session.items if i.originalname == "test_notebook_executes_and_renders_figures")
+        item.module.start_in_background(paths)
+
+
 @pytest.fixture(autouse=True)
 def _one_thread():
     """Run every test on one intra-op thread: the tensors here are tiny, and two threads on a

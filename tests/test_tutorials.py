@@ -7,6 +7,10 @@ the outputs of a full run (``make notebooks``), which the docs render.
 """
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -63,19 +67,44 @@ def test_the_sync_check_sees_an_edit_on_one_side(tmp_path):
     assert _cells(jupytext.read(path)) != _cells(py)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
-def test_notebook_executes_and_renders_figures(path, tmp_path, monkeypatch):
-    monkeypatch.setenv("NSD_TUTORIAL_FAST", "1")
-    monkeypatch.setenv("OMP_NUM_THREADS", "1")
-    monkeypatch.delenv("MPLBACKEND", raising=False)  # the kernel's inline backend renders PNGs
+def _execute(path: Path) -> tuple:
+    """Execute ``path`` with the small budget in a fresh kernel whose working directory is a new
+    scratch folder; returns the executed notebook and that folder."""
+    scratch = Path(tempfile.mkdtemp(prefix=f"tutorial_{path.stem}_"))
+    env = dict(os.environ, NSD_TUTORIAL_FAST="1", OMP_NUM_THREADS="1")
+    env.pop("MPLBACKEND", None)  # the kernel's inline backend renders PNGs
     nb = nbformat.read(path, as_version=4)
     client = nbclient.NotebookClient(nb, timeout=240, kernel_name="python3",
-                                     resources={"metadata": {"path": str(tmp_path)}})  # run in a scratch dir
-    client.execute()
-    outputs = [out for cell in nb.cells if cell.cell_type == "code" for out in cell.get("outputs", [])]
-    errors = [out for out in outputs if out.get("output_type") == "error"]
-    assert not errors, errors
-    figures = [out for out in outputs if "image/png" in out.get("data", {})]
-    assert len(figures) >= MIN_FIGURES.get(path.stem, 1), f"{path.name} rendered {len(figures)} figures"
-    assert not list(tmp_path.iterdir()), "tutorials must not write files"
+                                     resources={"metadata": {"path": str(scratch)}})  # run in the scratch dir
+    client.execute(env=env)
+    return nb, scratch
+
+
+_RUNS: dict = {}
+
+
+def start_in_background(paths) -> None:
+    """Start executing the tutorials one after the other in a background thread (called by
+    ``conftest.pytest_collection_finish`` when their test is selected): each runs in its own kernel
+    process, on the core the single-threaded suite leaves idle, so the suite waits for them at most
+    at the end instead of running them in line."""
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tutorials")
+    for path in paths:
+        _RUNS.setdefault(Path(path), pool.submit(_execute, Path(path)))
+    pool.shutdown(wait=False)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_notebook_executes_and_renders_figures(path):
+    run = _RUNS.get(path)
+    nb, scratch = run.result() if run is not None else _execute(path)
+    try:
+        outputs = [out for cell in nb.cells if cell.cell_type == "code" for out in cell.get("outputs", [])]
+        errors = [out for out in outputs if out.get("output_type") == "error"]
+        assert not errors, errors
+        figures = [out for out in outputs if "image/png" in out.get("data", {})]
+        assert len(figures) >= MIN_FIGURES.get(path.stem, 1), f"{path.name} rendered {len(figures)} figures"
+        assert not list(scratch.iterdir()), "tutorials must not write files"
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
