@@ -8,11 +8,10 @@ import torch
 def pytest_collection_finish(session):
     """The tutorials' execution test is selected: start the notebooks in the background now
     (``tests/test_tutorials.py``), so that they run beside the rest of the suite."""
-    paths = [item.callspec.params["path"] for item in session.items
-             if item.originalname == "test_notebook_executes_and_renders_figures"]
-    if paths:
-        item = next(i for i in session.items if i.originalname == "test_notebook_executes_and_renders_figures")
-        item.module.start_in_background(paths)
+    items = [item for item in session.items
+             if getattr(item, "originalname", None) == "test_notebook_executes_and_renders_figures"]
+    if items:  # (doctest items have no originalname)
+        items[0].module.start_in_background([item.callspec.params["path"] for item in items])
 
 
 @pytest.fixture(autouse=True)
