@@ -8,6 +8,8 @@ import torch
 def pytest_collection_finish(session):
     """The tutorials' execution test is selected: start the notebooks in the background now
     (``tests/test_tutorials.py``), so that they run beside the rest of the suite."""
+    if session.config.getoption("collectonly"):
+        return
     items = [item for item in session.items
              if getattr(item, "originalname", None) == "test_notebook_executes_and_renders_figures"]
     if items:  # (doctest items have no originalname)
