@@ -52,7 +52,9 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-__all__ = ["SentinelPolicy"]
+from ..detection.change_tests.sentinel import SENTINEL_KEY
+
+__all__ = ["SentinelPolicy", "SentinelProbe"]
 
 
 class SentinelPolicy(TensorDictModuleBase):
@@ -137,3 +139,97 @@ class SentinelPolicy(TensorDictModuleBase):
         flag = mask.reshape(*mask.shape, *(1,) * (tensordict.batch_dims - mask.ndim)).expand(tensordict.batch_size)
         tensordict.set(self.sentinel_key, flag.clone())
         return tensordict
+
+
+class SentinelProbe:
+    """Sentinel episodes from an env of their own: ``m`` short episodes of a frozen copy per test.
+
+    :class:`SentinelPolicy` takes its sentinel episodes out of the learner's batch, which needs
+    rows that start episodes. A probe needs nothing of the learner's layout (PPO's lockstep
+    episodes spanning batches, a flat single-env batch, rows a collector cuts): at each iteration
+    whose batch the detector stores or tests, it resets ``env`` (a batched TorchRL env of ``m``
+    envs of the same task, e.g. a second ``VectorPendulumEnv`` or ``SerialEnv``) and rolls out
+    ``horizon`` steps of a frozen copy of the actor (``env.rollout(horizon, frozen,
+    break_when_any_done=False)``). Each row's first episode, cut at ``horizon`` steps, is one
+    sentinel trajectory; its return estimates J_H of the frozen policy from the start
+    distribution (the finite-horizon return of Guo, Thomas & Brunskill, NIPS 2017, without
+    importance weights). The copy is re-taken at the first stored batch of each 2k window (and of
+    each arming), so both batches of a test come from one fixed policy: under H0 their returns are
+    i.i.d., whatever the learner does, and the two-sample test has its nominal size; the batches of
+    a window are disjoint, so the windowed CUSUM's ARL0 (Eq. 27) holds.
+
+    Give it to the detector, ``NonStationarityDetector(actor, probe=probe)`` (``test="sentinel"``
+    then): the detector rolls it out itself, only at the iterations that store or test. The
+    learner's batches are untouched (no regret in data); the cost is ``m * horizon`` env steps
+    and policy evaluations per tested iteration. A drift clock in ``env`` must move with the
+    learner's (tick its :class:`~torchrl_nsd.envs.DriftTransform` too): in the real world the probe
+    shares the learner's environment; in a simulation it is a second instance.
+
+    Args:
+        env: a batched TorchRL env (``batch_size == [m]``, ``m >= 2``) of the learner's task.
+        policy: the learner's actor; the frozen copy is ``copy.deepcopy(policy)``.
+        horizon: steps per sentinel episode (the estimand's horizon H).
+        sentinel_key: where the rollout's per-step flag (all ``True``) is written.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_nsd import VectorPendulumEnv, make_mlp_policy
+        >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
+        <torch._C.Generator object at ...>
+        >>> actor = make_mlp_policy(VectorPendulumEnv(num_envs=4, max_steps=200, seed=0))
+        >>> probe = SentinelProbe(VectorPendulumEnv(num_envs=8, max_steps=200, seed=1), actor, horizon=30)
+        >>> batch = probe.rollout()
+        >>> batch.batch_size, bool(batch["sentinel"].all())
+        (torch.Size([8, 30]), True)
+        >>> with torch.no_grad():
+        ...     _ = actor.module[0].module[0][0].bias.add_(1.0)  # the learner moves; the copy does not
+        >>> probe.frozen.module[0].module[0][0].bias.equal(actor.module[0].module[0][0].bias)
+        False
+        >>> probe.refresh()
+        >>> probe.frozen.module[0].module[0][0].bias.equal(actor.module[0].module[0][0].bias)
+        True
+    """
+
+    def __init__(self, env, policy, *, horizon: int, sentinel_key=SENTINEL_KEY) -> None:
+        from .._validation import check_positive_int
+
+        batch = tuple(getattr(env, "batch_size", ()))
+        if not callable(getattr(env, "rollout", None)) or len(batch) != 1 or batch[0] < 2:
+            raise ValueError(
+                "env must be a batched TorchRL env of m >= 2 envs (batch_size [m]), e.g. "
+                f"VectorPendulumEnv(num_envs=16) or SerialEnv(16, make_env); got {type(env).__name__} "
+                f"with batch_size {list(batch)}"
+            )
+        self.env = env
+        self.policy = policy
+        self.frozen = copy.deepcopy(policy).requires_grad_(False)
+        self.horizon = check_positive_int("horizon", horizon, minimum=2)
+        self.sentinel_key = sentinel_key
+        self.refreshes = 0  # how many times the copy was re-taken
+
+    @property
+    def num_envs(self) -> int:
+        return int(self.env.batch_size[0])
+
+    @torch.no_grad()
+    def refresh(self, iteration: int | None = None) -> None:
+        """Copy the live actor's weights into the frozen copy."""
+        self.frozen.load_state_dict(self.policy.state_dict())
+        self.refreshes += 1
+
+    @torch.no_grad()
+    def rollout(self) -> TensorDictBase:
+        """``m`` sentinel trajectories of ``horizon`` steps from the env's reset, as an ``[m, H]`` batch."""
+        td = self.env.rollout(self.horizon, self.frozen, auto_reset=True, break_when_any_done=False)
+        if tuple(td.batch_size) != (self.num_envs, self.horizon):
+            raise ValueError(f"the probe's rollout has batch_size {list(td.batch_size)}, expected "
+                             f"[{self.num_envs}, {self.horizon}]: give the probe an env with batch_size [m]")
+        td.set(self.sentinel_key, torch.ones(td.batch_size, dtype=torch.bool, device=td.device))
+        return td
+
+    def state_dict(self) -> dict:
+        return {"frozen": self.frozen.state_dict(), "refreshes": self.refreshes}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.frozen.load_state_dict(state["frozen"])
+        self.refreshes = int(state["refreshes"])

@@ -140,7 +140,7 @@ class _EpisodeHook(KeyedMixin, TrainerHookBase):
         that learns to survive longer leaves D_i with only the episodes that end early, then none.
         """
         cut = self.assembler.num_cut
-        if not cut:
+        if not cut or getattr(self, "probe", None) is not None:  # a probe's tests do not read these episodes
             return
         self._cut_seen = True
         self._warn_once(

@@ -98,7 +98,10 @@ class NonStationarityDetector(_EpisodeHook):
             mean return has converged (see ``convergence_window``/``convergence_rtol``).
         regime_lr: the policy's learning rate while the detector is armed (paper: 1e-5,
             with one optimizer step per batch; divide it by the number of steps per batch for
-            PPO-like learners); ``None`` leaves it alone. Ignored when ``adaptation`` is given.
+            PPO-like learners); ``None`` leaves it alone. ``"auto"`` (default): 1e-5, except
+            with ``test="sentinel"`` (a ``probe`` or a
+            :class:`~torchrl_nsd.collectors.SentinelPolicy`), whose test stays valid while the
+            policy learns: ``None`` there. Ignored when ``adaptation`` is given.
         adapt_lr: learning rate restored on an alarm; default: the policy's learning rate
             at registration (paper: 0.005). Ignored when ``adaptation`` is given.
         rearm_after: iterations of adaptation after an alarm before re-arming (with
@@ -123,11 +126,12 @@ class NonStationarityDetector(_EpisodeHook):
         min_episodes: a test whose batches hold fewer complete episodes is skipped (at least 2).
         first_batch_starts_episodes: whether the first fragments seen, when no step count says
             otherwise, start episodes (:class:`~torchrl_nsd.estimators.EpisodeAssembler`).
-        test: the change test of lines 9–10: ``"nsd_rl"`` (default,
+        test: the change test of lines 9–10: ``"nsd_rl"`` (the default without a ``probe``,
             :func:`~torchrl_nsd.detection.change_test`, importance sampling through π_μ),
             ``"returns"`` (the plain bootstrap test of the returns,
-            :func:`~torchrl_nsd.detection.returns_change_test`), ``"sentinel"`` (that test on the
-            rows a :class:`~torchrl_nsd.collectors.SentinelPolicy` ran with its frozen copy,
+            :func:`~torchrl_nsd.detection.returns_change_test`), ``"sentinel"`` (the default with a
+            ``probe``: that test on the rows a :class:`~torchrl_nsd.collectors.SentinelPolicy` or a
+            :class:`~torchrl_nsd.collectors.SentinelProbe` ran with its frozen copy,
             :func:`~torchrl_nsd.detection.sentinel_change_test`) or a callable with
             :func:`~torchrl_nsd.detection.change_test`'s signature
             (:mod:`torchrl_nsd.detection.change_tests`). It draws from the detector's generator.
@@ -147,6 +151,14 @@ class NonStationarityDetector(_EpisodeHook):
             a horizon-H prefix reads fragments correctly: use it with ``test="short_horizon"``
             (:class:`~torchrl_nsd.detection.ShortHorizonTest`). The mean return (logs, the
             ``"auto"`` activation rule) stays that of the complete episodes.
+        probe: a :class:`~torchrl_nsd.collectors.SentinelProbe`: ``D_i`` is then not the
+            learner's batch but the probe's rollout of ``m`` episodes of a frozen copy of the actor,
+            made by the detector at each iteration that stores or tests (the copy re-taken at
+            the first stored batch of each window). The learner's batch gives only the mean return
+            (logs, the ``"auto"`` rule), so any collector layout is tested, and the test stays
+            valid at the learner's own learning rate. Needs ``test="sentinel"`` (or
+            ``"returns"``, the same test on these all-sentinel batches) and
+            ``reference="previous"``.
 
     Examples:
         A plain loop (no ``Trainer``): collect, :meth:`step`, update.
@@ -212,7 +224,7 @@ class NonStationarityDetector(_EpisodeHook):
         target_arl0: float | None = None,
         num_resamples: int = 1000,
         activation: int | str = 0,
-        regime_lr: float | None = 1e-5,
+        regime_lr: float | None | str = "auto",
         adapt_lr: float | None = None,
         rearm_after: int = 50,
         on_detection: Sequence[Callable] = (),
@@ -226,11 +238,12 @@ class NonStationarityDetector(_EpisodeHook):
         layout: str = "auto",
         min_episodes: int = 2,
         first_batch_starts_episodes: bool = True,
-        test="nsd_rl",
+        test=None,
         reference: str = "previous",
         reference_lag: int = 1,
         schedule: NSDSchedule | None = None,
         sample: str = "episodes",
+        probe=None,
     ) -> None:
         if not hasattr(policy, "get_dist"):
             raise ValueError("policy must be a probabilistic actor exposing get_dist(), e.g. ProbabilisticActor")
@@ -244,6 +257,28 @@ class NonStationarityDetector(_EpisodeHook):
                 raise ValueError(f"on_detection entries must be callable, got {cb!r}")
         if estimator is not None and not isinstance(estimator, PerDecisionISEstimator):
             raise ValueError(f"estimator must be a PerDecisionISEstimator, got {type(estimator).__name__}")
+        if probe is not None:
+            from ..collectors.sentinel import SentinelProbe
+
+            if not isinstance(probe, SentinelProbe):
+                raise ValueError(f"probe must be a SentinelProbe, got {type(probe).__name__}")
+            if test is None:
+                test = "sentinel"
+            elif test not in ("sentinel", "returns"):
+                raise ValueError(
+                    f"test={test!r} cannot read a probe's batches (all rolled out by one frozen copy, not by the "
+                    "parameters the detector stores): use test='sentinel' (the default with a probe)"
+                )
+            if reference != "previous" or (schedule is not None and schedule.reference_mode != "previous"):
+                raise ValueError("a probe re-takes its frozen copy at each window: it needs reference='previous'")
+            if sample != "episodes":
+                raise ValueError("sample= is about the learner's batches, which a probe does not test: leave it")
+        self.probe = probe
+        test = "nsd_rl" if test is None else test
+        if isinstance(regime_lr, str):
+            if regime_lr != "auto":
+                raise ValueError(f"regime_lr must be a positive float, None or 'auto', got {regime_lr!r}")
+            regime_lr = None if test == "sentinel" else 1e-5
         if adaptation is None:
             adaptation = OptimizerReset(regime_lr=regime_lr, adapt_lr=adapt_lr, params=list(policy.parameters()))
         elif not all(callable(getattr(adaptation, m, None)) for m in ("on_arm", "on_alarm")):
@@ -335,15 +370,18 @@ class NonStationarityDetector(_EpisodeHook):
         d_i = self.episodes(batch)
         # no complete episode: no mean return (the auto activation rule skips it)
         mean = self._mean_return(d_i)
-        if self.sample == "starts" and self.layout != "rows":  # the episodes that start in the batch
-            d_i = self.assembler.gather_starts()
-        n = int(d_i.batch_size[0])
+        if self.probe is not None:  # D_i: the probe's rollout, made only if this iteration stores or tests
+            n = self.probe.num_envs
+        else:
+            if self.sample == "starts" and self.layout != "rows":  # the episodes that start in the batch
+                d_i = self.assembler.gather_starts()
+            n = int(d_i.batch_size[0])
 
         notes: list[tuple[str, str]] = []  # warnings, shown once the driver returns (pointing at the caller)
 
         def payload(j: int):  # line 6
             notes.extend(self._few(n))
-            return self._snapshot(d_i), self._params().clone()
+            return self._snapshot(self._probe_batch(store=True) if self.probe is not None else d_i), self._params().clone()
 
         def test(indices, references, records):  # lines 9–10
             notes.extend(self._few(n))
@@ -358,7 +396,8 @@ class NonStationarityDetector(_EpisodeHook):
                 ))
                 return [SkippedTest("too few complete episodes")]
             return [self.change_test(
-                self.policy, d_i, self._params(), ref_batch, ref_params, estimator=self.estimator,
+                self.policy, self._probe_batch() if self.probe is not None else d_i, self._params(), ref_batch, ref_params,
+                estimator=self.estimator,
                 alpha=self.alpha, num_resamples=self.num_resamples, generator=self.generator,
                 action_key=self.action_key,
             )]
@@ -367,6 +406,13 @@ class NonStationarityDetector(_EpisodeHook):
         for what, message in notes:
             self._warn_once(what, message)
         return self._log(record)
+
+    def _probe_batch(self, store: bool = False) -> TensorDictBase:
+        """The probe's rollout for this iteration; at a window's (or arming's) first store, the copy re-taken first."""
+        history = self.schedule.history
+        if store and (not history or history[-1].role != "store"):
+            self.probe.refresh(self.iteration)  # both batches of every test of the window: one frozen policy
+        return self.probe.rollout()
 
     def _few(self, n: int) -> list[tuple[str, str]]:
         """The warning of a stored or tested batch with fewer than :data:`FEW_EPISODES` episodes."""
@@ -398,6 +444,8 @@ class NonStationarityDetector(_EpisodeHook):
             lambda bp: {"batch": bp[0], "params": bp[1], "batch_size": list(bp[0].batch_size)}
         )
         state["generator"] = self.generator.get_state()
+        if self.probe is not None:
+            state["probe"] = self.probe.state_dict()
         return state
 
     def load_state_dict(self, state_dict: dict) -> None:
@@ -406,3 +454,7 @@ class NonStationarityDetector(_EpisodeHook):
             lambda v: (_as_tensordict(v["batch"], v["batch_size"]), _as_tensordict(v["params"], [])),
         )
         self.generator.set_state(state_dict["generator"])
+        if self.probe is not None:
+            if "probe" not in state_dict:
+                raise ValueError("this detector has a probe, the checkpoint has none: it was saved without one")
+            self.probe.load_state_dict(state_dict["probe"])
