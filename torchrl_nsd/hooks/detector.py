@@ -421,7 +421,7 @@ class NonStationarityDetector(_EpisodeHook):
         return [(
             "few", f"NSD-RL iteration {self.iteration}: the batch holds {n} complete episodes (fewer "
             f"than {FEW_EPISODES}): a change test's effective sample size is at most that, so it has "
-            f"little power; {self._more_episodes_advice()}",
+            f"little power; {self._more_episodes_advice() if self.probe is None else 'give the probe more envs'}",
         )]
 
     __call__ = step
