@@ -73,13 +73,17 @@ def test_every_test_runs_on_ppos_lockstep_layout():
     plain = NonStationarityDetector(actor, window=3, activation=2, num_resamples=50, regime_lr=None)
     collector = Collector(env, actor, frames_per_batch=256, total_frames=256 * 14,
                           auto_register_policy_transforms=False)
-    with pytest.warns(UserWarning):  # the default detector says its tests are skipped
+    # the default detector says, once two windows of tests have passed, that it tests under half of them, and why
+    with pytest.warns(UserWarning, match=r"only \d of 6 test iterations tested .*too few complete episodes.*probe="):
         for batch in collector:
             with_probe.step(batch)
             plain.step(batch)
     collector.shutdown()
     assert len(_tests(with_probe)) == 6 and all(r.skipped is None and not r.degenerate for r in _tests(with_probe))
-    assert sum(r.skipped is None and not r.degenerate for r in _tests(plain)) <= 2  # 2 of 6 measured
+    assert with_probe.coverage() == {"test_iterations": 6, "tested": 6, "skipped": 0, "degenerate": 0, "share": 1.0}
+    cov = plain.coverage()
+    assert cov["tested"] == sum(r.skipped is None and not r.degenerate for r in _tests(plain)) <= 2  # 2 of 6 measured
+    assert cov["skipped"] + cov["degenerate"] + cov["tested"] == 6
 
 
 def _swing_states():

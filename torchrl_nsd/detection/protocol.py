@@ -289,6 +289,41 @@ class Schedule:
                                "store/reference and end_iteration (or a ScheduleDriver)")
         return self.end_iteration(record, skipped=skipped)
 
+    def coverage(self) -> dict:
+        """How many test iterations actually tested: skipping is not testing.
+
+        Returns ``{"test_iterations", "tested", "skipped", "degenerate", "share"}``: the iterations
+        whose role was ``"test"``, those whose test entered the decision, those the engine could not
+        test (too few episodes, ...), those tested but left out (ESS < 2), and tested / test
+        iterations (``nan`` before the first).
+
+        >>> from types import SimpleNamespace
+        >>> from torchrl_nsd.detection import NSDSchedule
+        >>> ok, few = (SimpleNamespace(reject=False, ess_new=e, ess_old=9.0) for e in (9.0, 1.2))
+        >>> s = NSDSchedule(window=2, threshold=5, activation=0)
+        >>> for i, res in enumerate([None, None, ok, few, None, None, "skip"]):
+        ...     rec = s.begin_iteration(-1.0)
+        ...     if rec.role == "store":
+        ...         s.store(i)
+        ...     _ = s.end_iteration(rec, None if res == "skip" else res, skipped="no episode" if res == "skip" else None)
+        >>> [r.role for r in s.history], s.coverage()
+        (['store', 'store', 'test', 'test', 'store', 'store', 'test'], {'test_iterations': 3, 'tested': 1, 'skipped': 1, 'degenerate': 1, 'share': 0.3333333333333333})
+        """
+        history = self.history
+        cache = self.__dict__.get("_coverage_cache")  # (history list, records counted, tests, skipped, degenerate)
+        if cache is None or cache[0] is not history or cache[1] > len(history):
+            cache = (history, 0, 0, 0, 0)
+        _, seen, tests, skipped, degenerate = cache
+        for r in history[seen:]:  # only the records since the last call: a long run's logs stay cheap
+            if r.role == "test":
+                tests += 1
+                skipped += r.skipped is not None
+                degenerate += r.skipped is None and bool(r.degenerate)
+        self._coverage_cache = (history, len(history), tests, skipped, degenerate)
+        tested = tests - skipped - degenerate
+        return {"test_iterations": tests, "tested": tested, "skipped": skipped, "degenerate": degenerate,
+                "share": tested / tests if tests else math.nan}
+
     # -- checkpointing ---------------------------------------------------------------
     def state_dict(self, store_fn: Callable[[Any], Any] = lambda p: p) -> dict:
         """Plain state: the schedule's, and the rule's under ``"rule"``.

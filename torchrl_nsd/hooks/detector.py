@@ -403,9 +403,39 @@ class NonStationarityDetector(_EpisodeHook):
             )]
 
         (record,) = self.driver.step([mean], payload=payload, test=test, episodes=[n])
+        if record.role == "test":
+            notes.extend(self._coverage_note())
         for what, message in notes:
             self._warn_once(what, message)
         return self._log(record)
+
+    def coverage(self) -> dict:
+        """How many test iterations actually tested (:meth:`~torchrl_nsd.detection.Schedule.coverage`)."""
+        return self.schedule.coverage()
+
+    def _coverage_note(self) -> list[tuple[str, str]]:
+        """Once two windows of tests have passed: the warning of a detector that tests under half of them."""
+        cov = self.schedule.coverage()
+        if cov["test_iterations"] < 2 * self.window or cov["share"] >= 0.5:
+            return []
+        if cov["skipped"] >= cov["degenerate"]:
+            cause = ("its batches hold too few complete episodes (episodes that span batches: PPO's usual layout, "
+                     "or a flat single-env batch)")
+            fix = "collect more whole episodes per batch, or "
+        else:
+            cause = ("the importance weights between the compared batches collapse (the policy moves too much in k "
+                     "iterations: it learns at its own rate)")
+            fix = "freeze learning while armed (regime_lr, the paper's 1e-5), or "
+        if self.probe is not None:
+            fix = "give the probe more envs"
+        else:
+            fix += ("give it sentinel episodes of their own, probe=SentinelProbe(env, policy, horizon=H) "
+                    "(torchrl_nsd.collectors), whose test runs in any layout and keeps its size while the policy learns")
+        return [(
+            "coverage", f"NSD-RL iteration {self.iteration}: only {cov['tested']} of {cov['test_iterations']} test "
+            f"iterations tested ({cov['skipped']} skipped, {cov['degenerate']} with an effective sample size below 2): "
+            f"{cause}. The detector sees almost nothing: {fix}. detector.coverage() counts them.",
+        )]
 
     def _probe_batch(self, store: bool = False) -> TensorDictBase:
         """The probe's rollout for this iteration; at a window's (or arming's) first store, the copy re-taken first."""
@@ -429,6 +459,9 @@ class NonStationarityDetector(_EpisodeHook):
     def _log(self, record: ScheduleRecord) -> dict:
         record.lr = self._current_lr()
         out = {"nsd_m": float(record.m), "nsd_alarm": float(record.alarm), "log_pbar": False}
+        share = self.schedule.coverage()["share"]
+        if share == share:  # the share of test iterations that tested, once there was one
+            out["nsd_tested_share"] = float(share)
         for key in ("pvalue", "statistic", "ess", "episodes"):
             if getattr(record, key) is not None:
                 out[f"nsd_{key}"] = float(getattr(record, key))
