@@ -211,9 +211,28 @@ class StreamingObserver:
 
 
 class NoAdaptation:
-    """Arm ``"none"``: NSD-RL's regime learning rate from ī on, and no Adam reset on its alarms."""
+    """Arm ``"none"``: NSD-RL's regime learning rate from ī on, and no Adam reset on its alarms.
+
+    It is also a detection hook's adaptation strategy that does nothing:
+    ``NonStationarityDetector(policy, adaptation=NoAdaptation())`` (or a ``StreamingChangeDetector``'s)
+    leaves the learning rates and the optimizers alone at arming and on an alarm, so a detector only
+    observes the training it watches (pass it no ``optimizer``: it binds to none).
+
+    >>> import torch
+    >>> from torchrl_nsd import NonStationarityDetector, VectorPendulumEnv, make_mlp_policy
+    >>> policy = make_mlp_policy(VectorPendulumEnv(num_envs=2, max_steps=5, seed=0))
+    >>> det = NonStationarityDetector(policy, adaptation=NoAdaptation())
+    >>> det.adaptation.on_arm(0), det.adaptation.on_alarm(3)
+    (None, None)
+    """
 
     name = "none"
+
+    def on_arm(self, iteration: int) -> None:
+        """As a hook's adaptation: nothing at arming (no regime learning rate)."""
+
+    def on_alarm(self, iteration: int) -> None:
+        """As a hook's adaptation: nothing on an alarm (no optimizer reset)."""
 
     def bind(self, runner) -> None:
         for sched in runner.schedules:
