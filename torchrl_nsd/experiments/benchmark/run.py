@@ -44,7 +44,7 @@ from .reference import FixedReferenceObserver
 from .scenarios import BenchmarkScenario, benchmark_scenarios
 
 __all__ = ["BENCHMARK_FORMAT_VERSION", "DETECTORS", "BenchmarkSpec", "BenchmarkTask", "calibrate_streaming",
-           "execute_task", "execute_trunk", "run_tasks"]
+           "execute_task", "execute_trunk", "install_scenario_drift", "run_tasks", "scenario_env_observers"]
 
 BENCHMARK_FORMAT_VERSION = 2  # 2: the fixed-reference detector, targets (reward, actuator), shrink_perturb
 DETECTORS = ("nsd_rl", "returns_test", "page_hinkley", "adwin", "nsd_fixed_ref")
@@ -188,12 +188,39 @@ class BenchmarkSpec:
         ]
 
 
+def scenario_env_observers(scenario: BenchmarkScenario) -> list:
+    """The observers a scenario's change of the dynamics needs: ``[EnvParameterSchedule]`` for a
+    parameter target (``g``, ``max_torque``, ...), ``[]`` for a drift of the observation or reward.
+
+    Bound to a runner, the schedule sets the parameter for the runner's current iteration, so
+    bind it (``SeedBatchedRunner(..., observers=...)`` or ``fork(observers=...)``) where the run
+    starts or branches, before the change.
+    """
+    if scenario.target in ("observation", "reward"):
+        return []
+    return [EnvParameterSchedule(EnvParameterDrift(scenario.target, scenario.schedule()))]
+
+
+def install_scenario_drift(runner, scenario: BenchmarkScenario) -> None:
+    """Give ``runner`` the scenario's drift of the observation or reward where it is not the config's own.
+
+    A reward drift replaces the runner's (zero) observation drift by a reward
+    :class:`~torchrl_nsd.envs.DriftTransform`; an observation drift other than one ramp replaces
+    the schedule of the runner's drift; the config's own ramp and dynamics targets
+    (:func:`scenario_env_observers`) leave the runner as it is.
+    """
+    if scenario.target == "reward":  # the config's observation drift is zero: a reward drift instead
+        runner.drift = [DriftTransform(scenario.schedule(), in_keys=["reward"])]
+    elif scenario.target == "observation" and not scenario.config_ramp:
+        (drift,) = runner.drift
+        drift.schedule = scenario.schedule()
+
+
 def _observers(task: BenchmarkTask) -> list:
     scenario = task.scenario
     arm = {"none": [NoAdaptation()], "oracle_reset": [OracleReset(scenario.changes)], "adam_reset": [],
            "shrink_perturb": [ShrinkPerturbArm()]}[task.arm]
-    env = [EnvParameterSchedule(EnvParameterDrift(scenario.target, scenario.schedule()))] if scenario.target not in (
-        "observation", "reward") else []
+    env = scenario_env_observers(scenario)
     streaming = [StreamingObserver(_STREAMING[name][0], cal["params"], name=name) for name, cal in task.calibration.items()]
     fixed = [FixedReferenceObserver()] if task.arm == "none" else []
     return env + arm + [ReturnsTestObserver()] + streaming + fixed
@@ -215,11 +242,7 @@ def execute_task(task: BenchmarkTask) -> dict:
     else:
         trunk = torch.load(task.trunk, weights_only=False)
         runner = trunk.fork(task.config(), observers=observers)
-    if task.scenario.target == "reward":  # the config's observation drift is zero: a reward drift instead
-        runner.drift = [DriftTransform(task.scenario.schedule(), in_keys=["reward"])]
-    elif task.scenario.target == "observation" and not task.scenario.config_ramp:
-        (drift,) = runner.drift
-        drift.schedule = task.scenario.schedule()
+    install_scenario_drift(runner, task.scenario)
     results = runner.run()
     plain = next(o for o in observers if isinstance(o, ReturnsTestObserver))
     streams = {o.name: o.alarms() for o in observers if isinstance(o, StreamingObserver)}

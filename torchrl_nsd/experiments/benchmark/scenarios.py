@@ -24,6 +24,10 @@ Car, Eq. 28), built from :mod:`torchrl_nsd.envs.schedules`:
 * ``pendulum-learning-fast``: the paper's ramp while the policy still learns fast: armed at ī = 20
   with no regime learning rate (Adam at 0.005 throughout), i* = 100: consecutive policies differ,
   the regime where NSD-RL's importance sampling is meant to matter.
+* ``pendulum-learning-step`` / ``-gravity`` / ``-actuator``: the same learning run with another
+  change at i* = 100: a step of 1 rad/s on the observed velocity, g 10 → 12.5, max torque 2 → 1
+  (the learning family of the benchmark's issue; the sentinel test's scenarios,
+  ``docs/benchmark/sentinel_faults.md``).
 
 Examples:
     >>> s = benchmark_scenarios()["pendulum-step-phase5"]
@@ -31,8 +35,8 @@ Examples:
     ((255,), 250, 355, ('none',))
     >>> s.schedule()(torch.tensor([254, 255]))
     tensor([0., 1.])
-    >>> [c.changes for c in benchmark_scenarios(quick=True).values()][-4:]
-    [(80,), (80,), (50,), (50,)]
+    >>> [(c.changes, c.target) for c in benchmark_scenarios(quick=True).values()][-4:]
+    [((50,), 'observation'), ((50,), 'observation'), ((50,), 'g'), ((50,), 'max_torque')]
 """
 from __future__ import annotations
 
@@ -199,5 +203,16 @@ def benchmark_scenarios(quick: bool = False) -> dict[str, BenchmarkScenario]:
         "pendulum-learning-fast", "Pendulum, Section 6 ramp while learning fast (no regime lr, armed at 20)",
         "pendulum", fast_onset + after, fast_act, (("ramp", fast_onset, 0.2, 20),), (fast_onset,),
         config={**pend, "regime_lr": 0.005}))
+    # the learning family: pendulum-learning-fast's run (armed at ī = 20, Adam at 0.005 throughout, i* = 100)
+    # with other changes at i*: a step of the observed velocity, gravity, an actuator fault
+    for what, desc, delta, target in (
+        ("step", "a step of 1 rad/s on the observed velocity", 1.0, "observation"),
+        ("gravity", "gravity g 10 -> 12.5", 2.5, "g"),
+        ("actuator", "actuator fault, max torque 2 -> 1", -1.0, "max_torque"),
+    ):
+        out.append(BenchmarkScenario(
+            f"pendulum-learning-{what}", f"Pendulum, {desc} at i* while learning fast (no regime lr, armed at 20)",
+            "pendulum", fast_onset + after, fast_act, (("step", fast_onset, delta),), (fast_onset,),
+            config={**pend, "regime_lr": 0.005}, target=target))
     return {s.name: s for s in out}
 

@@ -6,8 +6,10 @@ small collector": :class:`SentinelObserver` owns a :class:`~torchrl_nsd.engines.
 of ``num_sentinels`` envs per seed that never learns. At each arming of seed ``j``'s schedule
 (``refresh="arming"``), or at the first store iteration of each of its 2k windows
 (``refresh="window"``), it copies seed ``j``'s current parameters into it, and collects, at every
-armed iteration and under the learner's drift (same schedule, same clock), ``num_sentinels``
-episodes of that frozen policy. The learner keeps
+armed iteration and under the learner's drift (same schedule, same clock; a change of the dynamics
+too: the parameter of each :class:`~torchrl_nsd.experiments.benchmark.observers.EnvParameterSchedule`
+among the learner's observers is set on the sentinels' env to its value at the iteration),
+``num_sentinels`` episodes of that frozen policy. The learner keeps
 its own ``cfg.num_envs`` envs: run it with ``N − num_sentinels`` to spend the same env steps as a
 routed batch of ``N`` whose sentinel rows are masked out of the loss (that is the cost of ε).
 
@@ -48,7 +50,7 @@ from ..._trajectories import episode_returns
 from ..._validation import check_choice
 from ...detection.change_tests import returns_change_test
 from ...detection.schedule import NSDSchedule
-from .observers import BOOTSTRAP_SEED_OFFSET, batch_rows, observer_schedules
+from .observers import BOOTSTRAP_SEED_OFFSET, EnvParameterSchedule, batch_rows, observer_schedules
 
 __all__ = ["SENTINEL_SEED_OFFSET", "SentinelObserver"]
 
@@ -107,7 +109,13 @@ class SentinelObserver:
         self.sentinel.policies[j].load_state_dict(self._runner.policies[j].state_dict())
 
     def on_iteration(self, runner, batch) -> None:
-        self._runner = runner
+        self._runner = runner  # for _refresh, during this call only (a copy of the observer copies no runner)
+        try:
+            self._observe(runner, batch)
+        finally:
+            self._runner = None
+
+    def _observe(self, runner, batch) -> None:
         learner = [float(episode_returns(batch_rows(batch, j)).mean()) for j in range(len(self.schedules))]
         starts = [not s.history or s.history[-1].role != "store" for s in self.schedules]
         records = [s.begin_iteration(r) for s, r in zip(self.schedules, learner)]  # arms (and refreshes) if due
@@ -122,6 +130,9 @@ class SentinelObserver:
         self.sentinel.iteration = runner.iteration  # the same drift clock, and the learner's drift
         for mine, theirs in zip(self.sentinel.drift, runner.drift):  # (a control forked with drift=False: none)
             mine.schedule = theirs.schedule
+        for obs in runner.observers:  # and the learner's dynamics: each parameter at this iteration's value
+            if isinstance(obs, EnvParameterSchedule):
+                obs.drift.set_clock(self.sentinel.base, runner.iteration)
         sb = self.sentinel.collect()
         rows = [batch_rows(sb, j) for j in range(len(self.schedules))]
         self.returns[runner.iteration] = torch.stack([episode_returns(r, dtype=torch.float64) for r in rows])
