@@ -292,13 +292,18 @@ def main():
     for sc in scenarios:
         onset = onsets[sc.name]
         print(f"\n=== {sc.name}: {sc.description}, i* = {onset}")
-        print(f"the change's first window's tests (i* + k … i* + 2k − 1: D_i against D_(i−k)), drift runs")
-        for (name, det), by in rows.items():
-            ramp = [t for s in by[sc.name] for t in s if onset + K_WINDOW <= t[0] < onset + 2 * K_WINDOW]
-            tested = [t for t in ramp if t[1]]
-            p, se, _ = rate([t[2] for t in tested])
-            print(f"  {name:7} {det:18} tests {len(ramp):4d}  tested {100 * len(tested) / max(1, len(ramp)):5.1f} %  "
-                  f"reject {100 * p:5.1f} % ± {100 * se:4.1f}")
+        for what, lo, hi in (
+            ("tests across the change (i* … i* + k − 1: D_i after i* against D_(i−k) before it)", onset, onset + K_WINDOW),
+            ("tests after it (i* + k … i* + 2k − 1: D_i against D_(i−k), both after i*; a ramp's both in the ramp)",
+             onset + K_WINDOW, onset + 2 * K_WINDOW),
+        ):
+            print(f"{what}, drift runs")
+            for (name, det), by in rows.items():
+                sel = [t for s in by[sc.name] for t in s if lo <= t[0] < hi]
+                tested = [t for t in sel if t[1]]
+                p, se, _ = rate([t[2] for t in tested])
+                print(f"  {name:7} {det:18} tests {len(sel):4d}  tested {100 * len(tested) / max(1, len(sel)):5.1f} %  "
+                      f"reject {100 * p:5.1f} % ± {100 * se:4.1f}")
         print(f"first alarm per seed, K = {K_ALARM} replayed for the tests, the calibrated detectors' own for "
               f"Page–Hinkley / ADWIN (None: no alarm); detected = first alarm in [i*, i* + {WITHIN}]; theory: "
               f"P(false alarm in a control run) = {100 * p_th:.2f} % ± {100 * se_th:.2f} (independent size-α tests "
