@@ -7,9 +7,11 @@ Usage (see docs/benchmark/sentinel.md and docs/benchmark/sentinel_faults.md for 
 
 ``--scenario`` names one scenario of the learning family or several (comma-separated; they must
 share the run's config up to the change at i*, as ``pendulum-learning-fast``, ``-step``,
-``-gravity`` and ``-actuator`` do). Every seed trains one trunk up to i*; at i* each scenario's
-drift run and one no-drift control are forked from it (the same run bitwise up to i*, so every
-scenario is scored on the same batches before i* and against the same controls). With one
+``-gravity`` and ``-actuator`` do); ``NAME@ONSET`` is the scenario with its step moved to ONSET
+(e.g. ``pendulum-learning-gravity@105``). Every seed trains one trunk up to the earliest i*; there
+each scenario's drift run and one no-drift control are forked from it (the same run bitwise up to
+the fork, so every scenario is scored on the same batches before it and against the same
+controls). With one
 scenario the numbers are those of a drift run and its control forked at i*, as before.
 ``--streaming`` adds Page–Hinkley and ADWIN on the learner's mean return (the benchmark's
 StreamingObserver, calibrated by ``calibrate_streaming`` to the target ARL0 of 2 arl0(K, α)
