@@ -4,6 +4,10 @@
   the warning says so and names ``set_truncated=True`` / ``layout='rows'``.
 * A ``DriftTransform`` with an iteration clock that nothing ticks warns after a few iterations,
   before a drift's onset at iteration 3 matters; a ticked run does not warn.
+* On a real torchrl ``Trainer``, a detector (NSD-RL or streaming) whose collector's env (or probe's
+  env) holds an iteration clock that no hook ticks says so at iteration 1, naming the transform and
+  ``DriftClockHook(transform).register(trainer)``, whichever order the hooks were registered in;
+  a clock ticked by a ``DriftClockHook`` or by the user's own hook is not reported.
 """
 from __future__ import annotations
 
@@ -12,10 +16,21 @@ import warnings
 import pytest
 import torch
 from torchrl.collectors import Collector
-from torchrl.envs import TransformedEnv
+from torchrl.envs import Compose, StepCounter, TransformedEnv
+from torchrl.trainers import DefaultOptimizationStepper, Trainer
 
-from torchrl_nsd import ClampedRamp, DriftTransform, NonStationarityDetector, VectorPendulumEnv, make_mlp_policy
-from torchrl_nsd.collectors import TensorRolloutCollector
+from torchrl_nsd import (
+    ClampedRamp,
+    DriftClockHook,
+    DriftTransform,
+    GPOMDPLoss,
+    NonStationarityDetector,
+    StreamingChangeDetector,
+    VectorPendulumEnv,
+    make_mlp_policy,
+)
+from torchrl_nsd.collectors import SentinelProbe, TensorRolloutCollector
+from torchrl_nsd.envs import Step, drift_transforms, unticked_iteration_clocks
 
 N_ENVS, HORIZON = 4, 50
 
@@ -100,3 +115,99 @@ def test_forgotten_drift_clock_warns_before_the_onset(collector_class, reset_at_
 def test_ticked_drift_clock_does_not_warn(collector_class, reset_at_each_iter):
     warned_at, clock = _drift_run(collector_class, tick=True, reset_at_each_iter=reset_at_each_iter, iterations=10)
     assert clock == 10 and warned_at is None
+
+
+# -- a forgotten iteration clock on a Trainer (issue 18, item 8) --------------------------------
+FORGOTTEN = "no hook of the trainer ticks"
+
+
+def _ramp():
+    # stale_after_episodes=None: only the detector's check can report it within these 4 iterations
+    return DriftTransform(ClampedRamp(onset=3, slope=0.2, duration=20), index=2, stale_after_episodes=None)
+
+
+def _trainer_run(*, clock: str | None, detector: str = "nsd_rl", probe_clock: str | None = None, iterations: int = 4):
+    """A hand-built Trainer (4 pendulums, one 50-step episode each per batch, G(PO)MDP) with a detector and a ramp from iteration 3 on the collector's env. ``clock``: None (forgotten),
+    ``"hook_before"`` / ``"hook_after"`` (a DriftClockHook registered before / after the detector)
+    or ``"own"`` (the user's own post_steps callable ticks it). ``probe_clock``: the same for the
+    clock of a SentinelProbe's env (None: no probe). Returns the forgotten-clock messages and the
+    collector env's clock at the end."""
+    torch.manual_seed(0)
+    drift = _ramp()
+    env = TransformedEnv(VectorPendulumEnv(num_envs=N_ENVS, max_steps=HORIZON, seed=0), drift)
+    policy = make_mlp_policy(env)
+    frames = N_ENVS * HORIZON
+    collector = Collector(env, policy, frames_per_batch=frames, total_frames=frames * iterations,
+                          reset_at_each_iter=True, auto_register_policy_transforms=False)
+    loss = GPOMDPLoss(policy)
+    trainer = Trainer(collector=collector, total_frames=frames * iterations, frame_skip=1, optim_steps_per_batch=1,
+                      loss_module=loss, optimizer=torch.optim.Adam(loss.parameters(), lr=5e-3),
+                      optimization_stepper=DefaultOptimizationStepper(), progress_bar=False, log_interval=1)
+    clocks = [(drift, clock)]
+    kw = {}
+    if probe_clock is not None:
+        probe_drift = _ramp()
+        probe_env = TransformedEnv(VectorPendulumEnv(num_envs=4, max_steps=HORIZON, seed=1),
+                                   Compose(StepCounter(), probe_drift))  # a Compose is walked too
+        kw["probe"] = SentinelProbe(probe_env, policy, horizon=10)
+        clocks.append((probe_drift, probe_clock))
+    if detector == "nsd_rl":
+        det = NonStationarityDetector(policy, window=2, activation=0, num_resamples=20, **kw)
+    else:
+        det = StreamingChangeDetector("page_hinkley", policy=policy, activation=0)
+    for transform, how in clocks:
+        if how == "hook_before":
+            DriftClockHook(transform).register(trainer, name=f"clock_{id(transform)}")
+    det.register(trainer)
+    for transform, how in clocks:
+        if how == "hook_after":
+            DriftClockHook(transform).register(trainer, name=f"clock_{id(transform)}")
+        elif how == "own":
+            trainer.register_op("post_steps", lambda transform=transform: transform.step_clock())
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        trainer.train()
+    return [str(w.message) for w in caught if FORGOTTEN in str(w.message)], drift.clock
+
+
+class TestForgottenClockOnATrainer:
+    @pytest.mark.parametrize("detector", ["nsd_rl", "streaming"])
+    def test_a_clock_no_hook_ticks_is_named_with_its_fix_before_the_onset(self, detector):
+        messages, clock = _trainer_run(clock=None, detector=detector)
+        assert clock == 0  # the ramp from iteration 3 never happened
+        assert len(messages) == 1, messages
+        (message,) = messages
+        assert "iteration 1:" in message  # reported at the second batch, before the onset at 3
+        assert "DriftTransform(schedule=ClampedRamp(" in message and "the collector's env" in message
+        assert "DriftClockHook(transform).register(trainer)" in message
+
+    @pytest.mark.parametrize("clock", ["hook_before", "hook_after", "own"])
+    def test_a_ticked_clock_is_not_reported(self, clock):
+        messages, value = _trainer_run(clock=clock)
+        assert value == 4 and messages == []
+
+    def test_the_probe_env_clock_is_checked_too(self):
+        messages, _ = _trainer_run(clock="hook_after", probe_clock=None)
+        assert messages == []
+        messages, value = _trainer_run(clock="hook_after", probe_clock="forgotten")
+        assert value == 4 and len(messages) == 1 and "the probe's env" in messages[0]
+        messages, _ = _trainer_run(clock="hook_after", probe_clock="hook_after")
+        assert messages == []
+
+
+def test_unticked_iteration_clocks_walks_nested_envs_and_skips_other_clocks():
+    inner = DriftTransform(Step(2, 1.0), index=2)
+    outer = DriftTransform(Step(2, 1.0), index=1, drift_key="drift_outer")
+    steps = DriftTransform(Step(2, 1.0), index=0, clock="steps", drift_key="drift_steps")
+    env = TransformedEnv(TransformedEnv(VectorPendulumEnv(num_envs=2, seed=0), inner),
+                         Compose(StepCounter(), outer, steps), auto_unwrap=False)  # a nested TransformedEnv
+    assert drift_transforms(env) == [outer, steps, inner]
+
+    class _Trainer:  # the stages a Trainer keeps its hooks in
+        def __init__(self, *hooks):
+            self._post_steps_ops = [(hook, {}) for hook in hooks]
+            self.collector = type("C", (), {"env": env})()
+
+    assert [t for _, t in unticked_iteration_clocks(_Trainer())] == [outer, inner]
+    assert [t for _, t in unticked_iteration_clocks(_Trainer(DriftClockHook(inner)))] == [outer]
+    assert drift_transforms(None) == [] and drift_transforms(VectorPendulumEnv(num_envs=2)) == []

@@ -33,7 +33,7 @@ from .._validation import (
 )
 from ..collectors import TensorRolloutCollector
 from ..detection.schedule import NSDSchedule
-from ..envs import TASKS, ClampedRamp, DriftClockHook, DriftTransform
+from ..envs import TASKS, ClampedRamp, DriftClockHook, DriftTransform, drift_transforms
 from ..envs.schedules import _check_finite_real
 from ..objectives import GPOMDPLoss
 from ..hooks.detector import NonStationarityDetector
@@ -370,13 +370,8 @@ def attach_nsd(
 
 
 def _find_drift(env) -> DriftTransform | None:
-    t = getattr(env, "transform", None)
-    if isinstance(t, DriftTransform):
-        return t
-    for sub in getattr(t, "transforms", []) or []:
-        if isinstance(sub, DriftTransform):
-            return sub
-    return None
+    found = drift_transforms(env)
+    return found[0] if found else None
 
 
 def make_nsd_trainer(

@@ -1,7 +1,7 @@
 """Environments and non-stationarity: tasks, drift schedules and the drift transform (Section 6)."""
 from __future__ import annotations
 
-from torchrl_nsd.envs.drift import CLOCKS, DriftClockHook, DriftTransform
+from torchrl_nsd.envs.drift import CLOCKS, DriftClockHook, DriftTransform, drift_transforms, unticked_iteration_clocks
 from torchrl_nsd.envs.mountain_car import VectorMountainCarEnv
 from torchrl_nsd.envs.pendulum import VectorPendulumEnv
 from torchrl_nsd.envs.parameter_drift import EnvParameterDrift
@@ -32,4 +32,6 @@ __all__ = [
     "Task",
     "VectorMountainCarEnv",
     "VectorPendulumEnv",
+    "drift_transforms",
+    "unticked_iteration_clocks",
 ]

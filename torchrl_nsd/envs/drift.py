@@ -31,7 +31,7 @@ from torchrl.trainers import TrainerHookBase
 from torchrl_nsd._validation import check_choice, check_key, check_positive_int
 from torchrl_nsd.envs.schedules import _check_finite_real
 
-__all__ = ["DriftTransform", "DriftClockHook", "CLOCKS"]
+__all__ = ["DriftTransform", "DriftClockHook", "CLOCKS", "drift_transforms", "unticked_iteration_clocks"]
 
 #: Clock types of :class:`DriftTransform`.
 CLOCKS = ("iteration", "steps", "episodes")
@@ -498,3 +498,74 @@ class DriftClockHook(TrainerHookBase):
         """Registers the hook at ``"post_steps"`` and its state under ``name``."""
         trainer.register_op("post_steps", self)
         trainer.register_module(name, self)
+
+
+def drift_transforms(env) -> list[DriftTransform]:
+    """Every :class:`DriftTransform` on ``env``'s outer transforms, outermost first.
+
+    Walks ``TransformedEnv`` (nested ones too, through ``base_env``) and ``Compose`` chains; it does
+    not look inside a ``SerialEnv``/``ParallelEnv``'s workers, where an ``"iteration"`` clock is
+    refused anyway. ``None`` or an env without transforms: ``[]``.
+
+    Examples:
+        >>> from torchrl.envs import Compose, StepCounter, TransformedEnv
+        >>> from torchrl_nsd.envs import Step, VectorPendulumEnv
+        >>> drift = DriftTransform(Step(onset=3, magnitude=1.0), index=2)
+        >>> env = TransformedEnv(VectorPendulumEnv(num_envs=2, seed=0), Compose(StepCounter(), drift))
+        >>> drift_transforms(env) == [drift]
+        True
+    """
+    found: list[DriftTransform] = []
+
+    def walk(transform) -> None:
+        if isinstance(transform, DriftTransform):
+            found.append(transform)
+        for sub in getattr(transform, "transforms", None) or []:  # Compose
+            walk(sub)
+
+    seen = set()
+    while env is not None and id(env) not in seen:
+        seen.add(id(env))
+        transform = getattr(env, "transform", None)
+        if transform is None:
+            break
+        walk(transform)
+        env = getattr(env, "base_env", None)
+    return found
+
+
+def _trainer_drift_clock_hooks(trainer) -> list[DriftClockHook]:
+    """The :class:`DriftClockHook` objects registered at any of ``trainer``'s stages."""
+    hooks = []
+    for name, ops in vars(trainer).items():
+        if not (name.endswith("_ops") and isinstance(ops, list)):
+            continue
+        for entry in ops:
+            op = entry[0] if isinstance(entry, tuple) else entry
+            while hasattr(op, "__wrapped__"):  # the Trainer's timing wrapper
+                op = op.__wrapped__
+            op = getattr(op, "__self__", op)  # a bound ``hook.__call__``
+            if isinstance(op, DriftClockHook):
+                hooks.append(op)
+    return hooks
+
+
+def unticked_iteration_clocks(trainer, envs: Sequence = ()) -> list[tuple[str, DriftTransform]]:
+    """The ``"iteration"``-clock :class:`DriftTransform` objects that no :class:`DriftClockHook` of
+    ``trainer`` ticks, as ``(where, transform)`` pairs.
+
+    Looks at the env of ``trainer.collector`` (``where="the collector's env"``) and at ``envs``
+    (``(where, env)`` pairs, e.g. a :class:`~torchrl_nsd.collectors.SentinelProbe`'s env), through
+    :func:`drift_transforms`; the hooks are the ones registered at any stage so far (call it once all
+    hooks are registered, e.g. at the trainer's first step). A clock nothing ticks never moves: its
+    drift never happens, and nothing else would say so.
+    """
+    ticked = {id(hook.transform) for hook in _trainer_drift_clock_hooks(trainer)}
+    collector_env = getattr(getattr(trainer, "collector", None), "env", None)
+    found, seen = [], set()
+    for where, env in [("the collector's env", collector_env), *envs]:
+        for transform in drift_transforms(env):
+            if transform.clock_type == "iteration" and id(transform) not in ticked and id(transform) not in seen:
+                seen.add(id(transform))
+                found.append((where, transform))
+    return found

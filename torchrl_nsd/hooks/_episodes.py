@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
+import weakref
 from dataclasses import dataclass
 
 from tensordict import TensorDictBase
@@ -208,10 +209,50 @@ class _EpisodeHook(KeyedMixin, TrainerHookBase):
             restore(self.schedule.phase)
 
     def _register(self, trainer, name: str, params) -> None:
-        """Bind the adaptation to the trainer's optimizer if unbound; append at ``"pre_steps_log"``."""
+        """Bind the adaptation to the trainer's optimizer if unbound; append at ``"pre_steps_log"``;
+        have the first two steps look for a forgotten drift clock (:meth:`_check_clocks`)."""
         if getattr(self.adaptation, "bound", True) is False:
             if getattr(trainer, "optimizer", None) is None:
                 raise ValueError(f"the trainer has no optimizer: pass optimizer= to {type(self).__name__}")
             self.adaptation.bind(trainer.optimizer, params)
         trainer.register_op("pre_steps_log", self)
         trainer.register_module(name, self)
+        self._clock_trainer = weakref.ref(trainer)
+        self._clock_suspects = None
+
+    def _check_clocks(self) -> None:
+        """Warn once, at the second step under a ``Trainer``, about an ``"iteration"``-clock
+        :class:`~torchrl_nsd.envs.DriftTransform` that nothing ticks.
+
+        At the first step every hook is registered (the trainer runs after its hooks are set up,
+        whichever order they were registered in): the iteration clocks of the collector's env (and
+        of a probe's env) that no :class:`~torchrl_nsd.envs.DriftClockHook` ticks
+        (:func:`~torchrl_nsd.envs.unticked_iteration_clocks`) become suspects. At the second step,
+        after the trainer's ``"post_steps"`` stage, a suspect whose clock has not moved (no other
+        hook or code ticked it either) is reported, naming the transform and the fix: its drift
+        would never happen. Nothing is checked in a plain loop (no trainer registered).
+        """
+        ref = self.__dict__.get("_clock_trainer")
+        if ref is None:
+            return
+        if self._clock_suspects is None:  # first step
+            trainer = ref()
+            probe_env = getattr(getattr(self, "probe", None), "env", None)
+            envs = [("the probe's env", probe_env)] if probe_env is not None else []
+            from ..envs import unticked_iteration_clocks
+
+            found = [] if trainer is None else unticked_iteration_clocks(trainer, envs)
+            self._clock_suspects = [(where, t, t.clock) for where, t in found]
+            return
+        self._clock_trainer = None  # second step: decide once
+        still = [(where, t) for where, t, clock in self._clock_suspects if t.clock == clock]
+        self._clock_suspects = []
+        for where, t in still:
+            self._warn_once(
+                f"clock-{id(t)}", f"{self._label} iteration {self.iteration}: {t!r} in {where} has an iteration "
+                "clock that no hook of the trainer ticks (no DriftClockHook drives it, and it did not move during "
+                "the first iteration), so its schedule never moves and the drift never happens. Register "
+                "DriftClockHook(transform).register(trainer) for it (attach_nsd(trainer, policy, env) does that "
+                "for the collector's env), or call transform.step_clock() once per collected batch from a hook of your own.",
+                stacklevel=4,  # the trainer's call of the hook (step -> _check_clocks -> _warn_once)
+            )

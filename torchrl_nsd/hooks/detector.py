@@ -367,6 +367,7 @@ class NonStationarityDetector(_EpisodeHook):
         at ``"pre_steps_log"``). Returns the iteration's log dict (``nsd_m``, ``nsd_alarm``,
         ``nsd_pvalue``, ...).
         """
+        self._check_clocks()
         d_i = self.episodes(batch)
         # no complete episode: no mean return (the auto activation rule skips it)
         mean = self._mean_return(d_i)

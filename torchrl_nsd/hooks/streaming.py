@@ -186,6 +186,7 @@ class StreamingChangeDetector(_EpisodeHook):
         ``"pre_steps_log"``). Returns the iteration's log dict (``streaming_alarm``,
         ``streaming_value`` when a value was fed, ``streaming_episodes``).
         """
+        self._check_clocks()
         returns = self._episode_returns(self.episodes(batch))
         n = 0 if returns is None else int(returns.numel())
         if n < self.min_episodes:
