@@ -14,7 +14,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.collectors import Collector
 
-from torchrl_nsd import NonStationarityDetector, NSDConfig, VectorPendulumEnv, make_policy
+from torchrl_nsd import NonStationarityDetector, NSDConfig, VectorPendulumEnv, make_mlp_policy, make_policy
 from torchrl_nsd.collectors import SentinelPolicy
 from torchrl_nsd.detection import CHANGE_TESTS, returns_change_test, sentinel_change_test
 from torchrl_nsd.detection.change_tests import sentinel_returns, sentinel_rows
@@ -164,3 +164,52 @@ def test_size_under_h0_while_the_policy_moves():
     p = sum(sent) / n
     assert n >= 380 and p <= 0.05 + 2 * math.sqrt(0.05 * 0.95 / n), (p, n)
     assert sum(base) / len(base) > 0.10  # the learner's returns move: the plain test rejects (18.5 % measured)
+
+
+def _probe_env(seed=1):
+    from torchrl.envs import TransformedEnv
+
+    from torchrl_nsd import ClampedRamp, DriftTransform
+
+    drift = DriftTransform(ClampedRamp(onset=0, slope=-0.2, duration=20), in_keys=[("next", "reward")])
+    return TransformedEnv(VectorPendulumEnv(num_envs=6, max_steps=200, seed=seed), drift), drift
+
+
+def test_probe_rolls_out_as_torchrls_collector_does_on_a_vector_env():
+    """On a VectorPendulumEnv the probe's rollout is the library's tensor program; it gives the batch
+    torchrl's own Collector (reset at each batch) gives with the same seeds, the drift included."""
+    from torchrl_nsd.collectors import SentinelProbe
+
+    torch.manual_seed(0)
+    actor = make_mlp_policy(VectorPendulumEnv(num_envs=6, seed=0))
+    env, drift = _probe_env()
+    probe = SentinelProbe(env, actor, horizon=30)
+    assert probe._tensor_rollout is not None
+    oracle_env, oracle_drift = _probe_env()
+    oracle = Collector(oracle_env, probe.frozen, frames_per_batch=6 * 30, total_frames=-1, reset_at_each_iter=True,
+                       auto_register_policy_transforms=False)
+    batches = iter(oracle)
+    for _ in range(2):
+        drift.step_clock(3), oracle_drift.step_clock(3)
+        torch.manual_seed(7)
+        got = probe.rollout()
+        torch.manual_seed(7)
+        want = next(batches)
+        assert got.batch_size == torch.Size([6, 30]) and bool(got["sentinel"].all())
+        for key in [("next", "reward"), ("next", "done"), "action", "observation", ("next", "drift")]:
+            torch.testing.assert_close(got[key], want[key], rtol=0, atol=1e-5)
+    assert float(got["next", "drift"][0, 0]) == pytest.approx(-1.2)  # clock 6: the ramp's -0.2 x 6
+    oracle.shutdown()
+
+
+def test_probe_on_other_envs_uses_env_rollout():
+    from torchrl_nsd.collectors import SentinelProbe
+    from torchrl_nsd.experiments.ppo import gym_pendulum
+
+    torch.manual_seed(0)
+    actor = make_mlp_policy(VectorPendulumEnv(num_envs=2, seed=0))
+    env = gym_pendulum(2)  # gymnasium envs in a SerialEnv: not the tensor program's
+    probe = SentinelProbe(env, actor, horizon=5)
+    assert probe._tensor_rollout is None
+    assert probe.rollout().batch_size == torch.Size([2, 5])
+    env.close()

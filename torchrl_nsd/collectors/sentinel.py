@@ -53,6 +53,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from ..detection.change_tests.sentinel import SENTINEL_KEY
+from .tensor_rollout import TensorRolloutCollector
 
 __all__ = ["SentinelPolicy", "SentinelProbe"]
 
@@ -161,7 +162,13 @@ class SentinelProbe:
     Give it to the detector, ``NonStationarityDetector(actor, probe=probe)`` (``test="sentinel"``
     then): the detector rolls it out itself, only at the iterations that store or test. The
     learner's batches are untouched (no regret in data); the cost is ``m * horizon`` env steps
-    and policy evaluations per tested iteration. A drift clock in ``env`` must move with the
+    and policy evaluations per stored or tested iteration. Where
+    :class:`~torchrl_nsd.collectors.TensorRolloutCollector` supports the env and the actor (a
+    :class:`~torchrl_nsd.envs.VectorPendulumEnv` or ``VectorMountainCarEnv``, bare or with
+    iteration-clock drifts), the rollout runs as one tensor program with it
+    (``reset_at_each_iter=True``: the same layout, the env's random stream drawn as torchrl's
+    ``Collector`` draws it), about twice as fast as ``env.rollout`` for 16 pendulums and 50 steps
+    (``benchmarks/bench_detector_cost.py``); any other batched env goes through ``env.rollout``. A drift clock in ``env`` must move with the
     learner's (tick its :class:`~torchrl_nsd.envs.DriftTransform` too): in the real world the probe
     shares the learner's environment; in a simulation it is a second instance.
 
@@ -206,6 +213,10 @@ class SentinelProbe:
         self.horizon = check_positive_int("horizon", horizon, minimum=2)
         self.sentinel_key = sentinel_key
         self.refreshes = 0  # how many times the copy was re-taken
+        self._tensor_rollout = None  # the library's whole-horizon rollout, where it supports env and policy
+        if TensorRolloutCollector.supports(env, self.frozen):
+            self._tensor_rollout = TensorRolloutCollector(
+                env, self.frozen, frames_per_batch=self.num_envs * self.horizon, reset_at_each_iter=True)
 
     @property
     def num_envs(self) -> int:
@@ -220,7 +231,10 @@ class SentinelProbe:
     @torch.no_grad()
     def rollout(self) -> TensorDictBase:
         """``m`` sentinel trajectories of ``horizon`` steps from the env's reset, as an ``[m, H]`` batch."""
-        td = self.env.rollout(self.horizon, self.frozen, auto_reset=True, break_when_any_done=False)
+        if self._tensor_rollout is not None:
+            td = self._tensor_rollout.rollout()  # every env reset, then H steps as one tensor program
+        else:
+            td = self.env.rollout(self.horizon, self.frozen, auto_reset=True, break_when_any_done=False)
         if tuple(td.batch_size) != (self.num_envs, self.horizon):
             raise ValueError(f"the probe's rollout has batch_size {list(td.batch_size)}, expected "
                              f"[{self.num_envs}, {self.horizon}]: give the probe an env with batch_size [m]")
