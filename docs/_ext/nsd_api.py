@@ -28,7 +28,8 @@ class Group:
 
 
 _EXPERIMENTS = tuple(f"torchrl_nsd.experiments.{m}" for m in (
-    "single_run", "guess_a_number", "scenarios", "sweep", "reproduce", "aggregate", "benchmark", "plotting", "stats"))
+    "single_run", "guess_a_number", "scenarios", "sweep", "reproduce", "aggregate", "benchmark", "plotting", "stats",
+    "ppo"))
 _TITLES = {"envs": "Envs and drift", "estimators": "Estimators", "detection": "Detection", "hooks": "Hooks",
            "adaptation": "Adaptation", "objectives": "Objectives", "engines": "Engines and collectors"}
 GROUPS = tuple(Group(slug, title, (f"torchrl_nsd.{slug}",) + (("torchrl_nsd.collectors",) if slug == "engines" else ()))
