@@ -7,7 +7,10 @@ the outputs of a full run (``make notebooks``), which the docs render.
 """
 from __future__ import annotations
 
+import ast
+import copy
 import os
+import re
 import shutil
 import tempfile
 from concurrent.futures import ThreadPoolExecutor
@@ -23,7 +26,40 @@ TUTORIALS = Path(__file__).resolve().parents[1] / "tutorials"
 NOTEBOOKS = sorted(TUTORIALS.glob("[0-9]*.ipynb"))
 # figures each tutorial must render (plt.show() -> image/png display data)
 MIN_FIGURES = {"01_drift_on_any_env": 4, "02_nsd_in_your_trainer": 1, "03_reproduce_the_paper": 1,
-               "04_ppo_with_nsd": 3}
+               "04_ppo_with_nsd": 2}
+
+
+def _stdout(nb) -> str:
+    return "".join(out.get("text", "") for cell in nb.cells if cell.cell_type == "code"
+                   for out in cell.get("outputs", []) if out.get("name") == "stdout")
+
+
+def _printed_list(text: str, label: str) -> list:
+    match = re.search(re.escape(label) + r"\s*(\[[^\]]*\])", text)
+    assert match, f"the notebook printed no {label!r}"
+    return ast.literal_eval(match.group(1))
+
+
+def check_ppo_tutorial(nb, full: bool) -> None:
+    """What tutorial 4 shows (issue 18, item 9): PPO at its own rate (Adam 3e-4 throughout, no regime
+    rate), the usual layout (fixed 200-step episodes in lockstep, spanning batches: complete episodes
+    in few batches, no random horizons), a SentinelProbe's test; the full run detects the ramp."""
+    text = _stdout(nb)
+    code = "\n".join(cell.source for cell in nb.cells if cell.cell_type == "code")
+    assert "actor learning rate over the run: 3.0e-04 to 3.0e-04" in text
+    assert "test sentinel_test, regime learning rate None" in text
+    assert "SentinelProbe(" in code and "RandomHorizon" not in code and "regime_lr=" not in code
+    episodes = _printed_list(text, "complete episodes in the learner's batches, first 12 iterations:")
+    n_envs = int(re.search(r"(\d+) envs x \d+ steps per batch", text).group(1))
+    ends = [e for e in episodes if e]
+    assert ends and set(ends) == {n_envs} and len(ends) <= len(episodes) // 3, episodes  # lockstep episodes
+    if full:
+        detections = _printed_list(text, "detections at iterations")
+        onset = int(re.search(r"\(onset i\* = (\d+)\)", text).group(1))
+        assert detections and onset <= detections[0] <= onset + 20, (detections, onset)
+
+
+CHECKS = {"04_ppo_with_nsd": check_ppo_tutorial}
 
 
 def _cells(nb):
@@ -56,6 +92,23 @@ def test_committed_notebook_carries_its_full_run(path):
     assert not [out for out in outputs if out.get("output_type") == "error"]
     figures = [out for out in outputs if "image/png" in out.get("data", {})]
     assert len(figures) >= MIN_FIGURES.get(path.stem, 1), f"{path.name} holds {len(figures)} figures"
+    if path.stem in CHECKS:
+        CHECKS[path.stem](nb, full=True)
+
+
+def test_the_ppo_checks_see_a_regime_rate_and_a_missed_change():
+    """The checks above fail on tutorial 4's committed run edited to show a regime rate, or no detection."""
+    nb = nbformat.read(TUTORIALS / "04_ppo_with_nsd.ipynb", as_version=4)
+    check_ppo_tutorial(nb, full=True)
+    for old, new in [("learning rate over the run: 3.0e-04", "learning rate over the run: 1.0e-05"),
+                     ("detections at iterations [", "detections at iterations [], was [")]:
+        edited = copy.deepcopy(nb)
+        for cell in edited.cells:
+            for out in cell.get("outputs", []) if cell.cell_type == "code" else []:
+                if out.get("name") == "stdout":
+                    out["text"] = out["text"].replace(old, new)
+        with pytest.raises(AssertionError):
+            check_ppo_tutorial(edited, full=True)
 
 
 def test_the_sync_check_sees_an_edit_on_one_side(tmp_path):
@@ -106,5 +159,7 @@ def test_notebook_executes_and_renders_figures(path):
         figures = [out for out in outputs if "image/png" in out.get("data", {})]
         assert len(figures) >= MIN_FIGURES.get(path.stem, 1), f"{path.name} rendered {len(figures)} figures"
         assert not list(scratch.iterdir()), "tutorials must not write files"
+        if path.stem in CHECKS:
+            CHECKS[path.stem](nb, full=False)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
