@@ -20,7 +20,7 @@ Detectors (``--configs``):
 
 * ``nsd_rl``: NSD-RL with the library's defaults (k = 10, K = 3, B = 1000, regime lr 1e-5), on the
   layout the previous tutorial used so that its tests have episodes to compare: each episode ends
-  after 40 + Geometric(0.2) steps (:class:`RandomHorizon`), ~34 complete episodes per batch;
+  after 40 + Geometric(0.2) steps (:class:`RandomHorizon`), ~23 complete episodes per batch;
 * ``probe_gym50`` / ``probe_gym200``: ``test="sentinel"`` with a
   :class:`~torchrl_nsd.collectors.SentinelProbe` of m = 16 gymnasium ``Pendulum-v1`` envs (a second
   ``SerialEnv``), horizon 50 / 200, on the tutorial's fixed 200-step layout;
@@ -50,7 +50,7 @@ from torchrl_nsd.experiments.ppo import PPOLearner, gym_pendulum
 
 torch.set_num_threads(1)
 
-N_ENVS, FRAMES = 64, 24  # tutorial 4's batch: 24 steps of each of 64 envs
+N_ENVS, FRAMES = 16, 64  # tutorial 4's full-mode batch: 64 steps of each of 16 envs (PPOLearner: 40 Adam steps)
 CONFIGS = ("nsd_rl", "probe_gym50", "probe_gym200", "probe_vec50", "probe_vec200")
 
 
@@ -115,7 +115,7 @@ class Loop:
     def block(self, n: int) -> dict:
         """``n`` iterations: wall and CPU seconds, the detector's share, the roles it played."""
         det_wall = det_cpu = 0.0
-        roles = []
+        roles, tested = [], 0
         w0, c0 = time.perf_counter(), time.process_time()
         for _ in range(n):
             batch = next(self.batches)
@@ -124,12 +124,14 @@ class Loop:
                 self.detector.step(batch)
                 det_wall += time.perf_counter() - dw
                 det_cpu += time.process_time() - dc
-                roles.append(self.detector.history[-1].role)
+                record = self.detector.history[-1]
+                roles.append(record.role)
+                tested += record.pvalue is not None  # a test that ran (not skipped for too few episodes)
             self.learner.update(batch)
             for clock in self.clocks:
                 clock.step_clock()
         return {"wall": time.perf_counter() - w0, "cpu": time.process_time() - c0,
-                "det_wall": det_wall, "det_cpu": det_cpu, "roles": roles}
+                "det_wall": det_wall, "det_cpu": det_cpu, "roles": roles, "tested": tested}
 
     def close(self):
         self.collector.shutdown()
@@ -149,7 +151,8 @@ def measure(config: str, window: int, pairs: int) -> dict:
     a.close(), b.close()
     full = [(x, y) for x, y in blocks if x["roles"] == ["store"] * window + ["test"] * window]
     med = statistics.median
-    out = {"config": config, "blocks": len(blocks), "full_windows": len(full), "alarms": alarms}
+    out = {"config": config, "blocks": len(blocks), "full_windows": len(full), "alarms": alarms,
+           "tests_run": sum(x["tested"] for x, _ in blocks), "tests_due": window * len(blocks)}
     for clock in ("wall", "cpu"):
         loop = med(y[clock] for _, y in blocks)
         out[f"loop_{clock}"] = loop / n  # seconds per iteration, B
@@ -166,15 +169,15 @@ def table(rows: list[dict], window: int, pairs: int) -> str:
         f"{N_ENVS} envs x {FRAMES} steps per batch; medians over blocks.",
         "",
         "| detector | loop s/iter (B), wall / CPU | detector s/iter, wall / CPU | detector / loop, wall / CPU "
-        "| (A − B) / B, wall / CPU | full windows | alarms |",
-        "|---|---:|---:|---:|---:|---:|---|",
+        "| (A − B) / B, wall / CPU | full windows | tests run | alarms |",
+        "|---|---:|---:|---:|---:|---:|---:|---|",
     ]
     for r in rows:
         lines.append(
             f"| `{r['config']}` | {r['loop_wall']:.3f} / {r['loop_cpu']:.3f} | {r['det_wall_s']:.3f} / "
             f"{r['det_cpu_s']:.3f} | {100 * r['det_wall']:.1f} % / {100 * r['det_cpu']:.1f} % | "
             f"{100 * r['ab_wall']:.1f} % / {100 * r['ab_cpu']:.1f} % | {r['full_windows']} of {r['blocks']} | "
-            f"{r['alarms'] or 'none'} |")
+            f"{r['tests_run']} of {r['tests_due']} | {r['alarms'] or 'none'} |")
     return "\n".join(lines)
 
 
