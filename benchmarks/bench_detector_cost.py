@@ -7,7 +7,9 @@ envs with torchrl's ``Collector`` (no reset between batches: episodes span batch
 ``detector.step(batch)``, then PPO's epochs of minibatches, then ``drift.step_clock()``.
 
 Two copies of that loop live in this process: **A** calls ``detector.step(batch)``, **B** does not;
-otherwise they are built alike (same seeds). They run interleaved, ABAB..., in blocks of one full
+otherwise they are built alike (same env layout, same seeds). They run interleaved, AB BA AB BA ...
+(each arm first in half the pairs: in a first run with A always first, A − B exceeded the
+detector's own time by ~5 % of the loop for three of four detectors), in blocks of one full
 detector window (2k iterations; the detector is armed from iteration 0, so a block holds exactly
 k storing and k testing iterations: the mean over a window is the cost of an armed detector, the
 idle iterations before arming cost only the episode bookkeeping). Per block it records the wall
@@ -20,7 +22,8 @@ Detectors (``--configs``):
 
 * ``nsd_rl``: NSD-RL with the library's defaults (k = 10, K = 3, B = 1000, regime lr 1e-5), on the
   layout the previous tutorial used so that its tests have episodes to compare: each episode ends
-  after 40 + Geometric(0.2) steps (:class:`RandomHorizon`), ~23 complete episodes per batch;
+  after 40 + Geometric(0.2) steps (:class:`RandomHorizon`), about 16 x 64 / 45 ≈ 23 expected complete
+  episodes per batch once the resets have spread out;
 * ``probe_gym50`` / ``probe_gym200``: ``test="sentinel"`` with a
   :class:`~torchrl_nsd.collectors.SentinelProbe` of m = 16 gymnasium ``Pendulum-v1`` envs (a second
   ``SerialEnv``), horizon 50 / 200, on the tutorial's fixed 200-step layout;
@@ -30,7 +33,7 @@ Detectors (``--configs``):
 Usage (a busy machine: one torch thread, ``nice``)::
 
     OMP_NUM_THREADS=1 nice -n 10 .venv/bin/python benchmarks/bench_detector_cost.py \
-        [--configs nsd_rl probe_vec50 ...] [--pairs 3] [--window 10] [--out results.md]
+        [--configs nsd_rl probe_vec50 ...] [--pairs 4] [--window 10] [--out table.md]
 """
 from __future__ import annotations
 
@@ -78,9 +81,9 @@ def _drift():
 
 
 class Loop:
-    """One copy of tutorial 4's loop; ``detector`` None: the B arm."""
+    """One copy of tutorial 4's loop on ``config``'s layout; ``detect=False``: the B arm (no detector)."""
 
-    def __init__(self, config: str | None, window: int, seed: int = 0):
+    def __init__(self, config: str, window: int, seed: int = 0, detect: bool = True):
         torch.manual_seed(seed)
         self.drift = _drift()
         if config == "nsd_rl":
@@ -92,10 +95,10 @@ class Loop:
         self.learner = PPOLearner(env)
         self.clocks = [self.drift]
         self.detector = None
-        if config == "nsd_rl":
+        if detect and config == "nsd_rl":
             self.detector = NonStationarityDetector(self.learner.actor, optimizer=self.learner.optimizers,
                                                     window=window, activation=0, seed=seed)
-        elif config is not None:
+        elif detect:
             horizon = int(config.removeprefix("probe_gym").removeprefix("probe_vec"))
             probe_drift = _drift()
             if config.startswith("probe_gym"):
@@ -139,20 +142,25 @@ class Loop:
 
 
 def measure(config: str, window: int, pairs: int) -> dict:
-    a, b = Loop(config, window), Loop(None, window)
+    a, b = Loop(config, window), Loop(config, window, detect=False)  # the same env layout, with and without
     n = 2 * window
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # e.g. the NSD-RL warm-up's few episodes
         a.block(n), b.block(n)  # warm-up
         blocks = []
-        for _ in range(pairs):
-            blocks.append((a.block(n), b.block(n)))
+        for j in range(pairs):  # ABBA ABBA ...: each arm first in half the pairs (no order bias)
+            if j % 2:
+                y = b.block(n)
+                blocks.append((a.block(n), y))
+            else:
+                blocks.append((a.block(n), b.block(n)))
     alarms = list(a.detector.detections)
     a.close(), b.close()
     full = [(x, y) for x, y in blocks if x["roles"] == ["store"] * window + ["test"] * window]
     med = statistics.median
     out = {"config": config, "blocks": len(blocks), "full_windows": len(full), "alarms": alarms,
            "tests_run": sum(x["tested"] for x, _ in blocks), "tests_due": window * len(blocks)}
+    out["pairs_cpu_s"] = [(round(x["cpu"], 2), round(y["cpu"], 2), round(x["det_cpu"], 2)) for x, y in blocks]
     for clock in ("wall", "cpu"):
         loop = med(y[clock] for _, y in blocks)
         out[f"loop_{clock}"] = loop / n  # seconds per iteration, B
@@ -165,7 +173,7 @@ def measure(config: str, window: int, pairs: int) -> dict:
 
 def table(rows: list[dict], window: int, pairs: int) -> str:
     lines = [
-        f"{pairs} ABAB pairs of blocks of one 2k = {2 * window}-iteration window each (one warm-up pair dropped); "
+        f"{pairs} interleaved pairs (AB BA ...) of blocks of one 2k = {2 * window}-iteration window each (one warm-up pair dropped); "
         f"{N_ENVS} envs x {FRAMES} steps per batch; medians over blocks.",
         "",
         "| detector | loop s/iter (B), wall / CPU | detector s/iter, wall / CPU | detector / loop, wall / CPU "
@@ -184,7 +192,7 @@ def table(rows: list[dict], window: int, pairs: int) -> str:
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--configs", nargs="+", choices=CONFIGS, default=list(CONFIGS))
-    parser.add_argument("--pairs", type=int, default=3)
+    parser.add_argument("--pairs", type=int, default=4)
     parser.add_argument("--window", type=int, default=10)
     parser.add_argument("--out", default=None, help="also write the table to this Markdown file")
     args = parser.parse_args()
