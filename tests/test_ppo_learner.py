@@ -1,4 +1,4 @@
-"""PPOLearner (the PPO of the detection benchmarks) and NoAdaptation as a hook's adaptation."""
+"""PPOLearner (the PPO of tutorial 4 and of the detection benchmarks) and NoAdaptation as a hook's adaptation."""
 from __future__ import annotations
 
 import copy
@@ -9,13 +9,13 @@ from torchrl.collectors import Collector
 
 from torchrl_nsd import NonStationarityDetector, VectorPendulumEnv
 from torchrl_nsd.experiments.benchmark import NoAdaptation
-from torchrl_nsd.experiments.benchmark.ppo import PPOLearner
+from torchrl_nsd.experiments.ppo import PPOLearner
 
 
 def _loop(seed=0):
     torch.manual_seed(seed)
     env = VectorPendulumEnv(num_envs=4, max_steps=20, seed=seed)
-    ppo = PPOLearner(env, epochs=2, minibatches=4)
+    ppo = PPOLearner(env, epochs=2, minibatch=16)  # 64 frames: 4 minibatches
     collector = Collector(env, ppo.actor, frames_per_batch=64, total_frames=-1, auto_register_policy_transforms=False)
     return {"ppo": ppo, "collector": collector}
 
@@ -37,8 +37,9 @@ def test_update_takes_epochs_times_minibatches_adam_steps_at_a_fixed_lr():
         _step(state)
     ppo = state["ppo"]
     assert ppo.steps == 3 * 2 * 4
-    assert next(iter(ppo.optimizer.state.values()))["step"] == 24  # Adam counted the same steps
-    assert all(g["lr"] == 3e-4 for g in ppo.optimizer.param_groups)
+    for opt in ppo.optimizers:
+        assert next(iter(opt.state.values()))["step"] == 24  # both Adams counted the same steps
+        assert all(g["lr"] == 3e-4 for g in opt.param_groups)
     assert not torch.equal(before, _params(ppo.actor))
 
 
@@ -50,9 +51,10 @@ def test_a_deepcopy_forks_the_loop_and_the_copy_learns_its_own_actor():
     rng = torch.get_rng_state()
     fork = copy.deepcopy(state)
     ppo, twin = state["ppo"], fork["ppo"]
-    # the copy's loss (its optimizer's tensors) is the copy's actor, not the original's
+    # the copy's loss and Adam act on the copy's actor, not the original's
     actor_ptrs = {p.data_ptr() for p in twin.actor.parameters()}
     assert actor_ptrs <= {p.data_ptr() for p in twin.loss.parameters()}
+    assert actor_ptrs == {p.data_ptr() for g in twin.actor_opt.param_groups for p in g["params"]}
     assert not actor_ptrs & {p.data_ptr() for p in ppo.actor.parameters()}
     assert fork["collector"].policy is twin.actor
     outs = []
@@ -75,19 +77,19 @@ def test_a_discrete_action_spec_gets_a_categorical_actor():
     from torchrl.envs import GymEnv
 
     env = GymEnv("CartPole-v1")
-    ppo = PPOLearner(env)
+    ppo = PPOLearner(env, epochs=2, minibatch=8)
     td = ppo.actor(env.reset())
     assert td["action"].sum() == 1 and td["action"].shape == (2,)  # one-hot
     dist = ppo.actor.get_dist(td)
     torch.testing.assert_close(td["action_log_prob"], dist.log_prob(td["action"]))
     with torch.no_grad():
         rollout = env.rollout(30, ppo.actor)
-    ppo.update(rollout)
-    assert ppo.steps == 8
+    ppo.update(rollout)  # the rollout stops at the episode's end: 2 epochs of ceil(steps / 8) minibatches
+    assert ppo.steps == 2 * -(-rollout.numel() // 8) > 0
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    (dict(lr=0.0), "lr"), (dict(lr=True), "lr"), (dict(epochs=0), "epochs"), (dict(minibatches=-1), "minibatches"),
+    (dict(lr=0.0), "lr"), (dict(lr=True), "lr"), (dict(epochs=0), "epochs"), (dict(minibatch=-1), "minibatch"),
 ])
 def test_bad_arguments_are_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -109,7 +111,7 @@ def test_no_adaptation_leaves_the_learning_rate_and_adam_alone_where_the_default
     runs = {}
     for name in ("default", "none"):
         ppo = PPOLearner(env)
-        kw = {"adaptation": NoAdaptation()} if name == "none" else {"optimizer": ppo.optimizer}
+        kw = {"adaptation": NoAdaptation()} if name == "none" else {"optimizer": ppo.optimizers}
         det = NonStationarityDetector(ppo.actor, window=2, activation=1, threshold=1, alpha=0.99, num_resamples=50,
                                       rearm_after=1, **kw)
         collector = Collector(env, ppo.actor, frames_per_batch=80, total_frames=80 * 8, reset_at_each_iter=True,
@@ -120,7 +122,7 @@ def test_no_adaptation_leaves_the_learning_rate_and_adam_alone_where_the_default
         runs[name] = (det, ppo)
     det, ppo = runs["none"]
     assert det.detections  # alpha = 0.99, K = 1: alarms; they changed nothing
-    assert {g["lr"] for g in ppo.optimizer.param_groups} == {3e-4}
-    assert next(iter(ppo.optimizer.state.values()))["step"] == 8 * 8  # never reset
+    assert {g["lr"] for g in ppo.actor_opt.param_groups} == {3e-4}
+    assert next(iter(ppo.actor_opt.state.values()))["step"] == 8 * 10  # never reset (10 epochs of one minibatch)
     d_det, d_ppo = runs["default"]
-    assert d_det.detections and next(iter(d_ppo.optimizer.state.values()))["step"] < 8 * 8  # reset on an alarm
+    assert d_det.detections and next(iter(d_ppo.actor_opt.state.values()))["step"] < 8 * 10  # reset on an alarm

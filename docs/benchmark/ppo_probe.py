@@ -6,7 +6,7 @@ Usage (see docs/benchmark/ppo_probe.md for the measured numbers):
     PYTHONPATH=. python docs/benchmark/ppo_probe.py --curve --seeds 0 --iterations 400   # the learner alone
     PYTHONPATH=. python docs/benchmark/ppo_probe.py --layouts                  # tested % per layout
 
-The learner (:class:`~torchrl_nsd.experiments.benchmark.ppo.PPOLearner`): TorchRL ClipPPOLoss + GAE,
+The learner (:class:`~torchrl_nsd.experiments.ppo.PPOLearner`): TorchRL ClipPPOLoss + GAE,
 a TanhNormal actor and a value net, one Adam at 3e-4 throughout (no regime learning rate), 2 epochs
 x 4 minibatches per batch, on ``VectorPendulumEnv(num_envs=4, max_steps=200)`` with a ``Collector``
 of 256 frames per batch and no ``reset_at_each_iter``: layout (a), 200-step episodes spanning 64-step
@@ -63,7 +63,7 @@ from torchrl_nsd.collectors import SentinelProbe
 from torchrl_nsd.detection import WindowedCUSUM
 from torchrl_nsd.experiments.benchmark import NoAdaptation
 from torchrl_nsd.experiments.benchmark.metrics import simulate_cusum_false_alarms
-from torchrl_nsd.experiments.benchmark.ppo import PPOLearner
+from torchrl_nsd.experiments.ppo import PPOLearner
 
 from sentinel import parse_seeds, rate  # docs/benchmark/sentinel.py, beside this script
 
@@ -119,7 +119,7 @@ class Loop:
         torch.manual_seed(seed)
         self.env, base, ramp = pendulum(envs, seed, episode_reward=True)
         self.bases, self.ramps, self.changes = [base], [ramp], []
-        self.ppo = PPOLearner(self.env)
+        self.ppo = PPOLearner(self.env, epochs=2, minibatch=-(-envs * frames // 4))  # 2 epochs x 4 minibatches
         actor = self.ppo.actor
         self.detectors = {}
         if detectors:
@@ -340,7 +340,7 @@ def layout_runs(iterations=40):
     for name, spec in specs.items():
         torch.manual_seed(0)
         env = spec["make"](spec["envs"], 0)
-        ppo = PPOLearner(env)
+        ppo = PPOLearner(env, epochs=2, minibatch=-(-spec["envs"] * spec["frames"] // 4))  # 2 epochs x 4 minibatches
         probe = SentinelProbe(spec["make"](PROBE_ENVS, PROBE_SEED_OFFSET), ppo.actor, horizon=50)
         kw = dict(window=K_WINDOW, activation=ACT, threshold=NEVER, alpha=ALPHA, num_resamples=B,
                   adaptation=NoAdaptation())

@@ -7,16 +7,20 @@ One place for the PPO that ``tutorials/04_ppo_with_nsd.py`` teaches with and tha
   vectorised env: fixed 200-step episodes, envs in lockstep), with a ``StepCounter`` and any
   further transforms on the *outer* env (where a :class:`~torchrl_nsd.envs.DriftTransform` with an
   iteration clock must sit);
-* :class:`PPOLearner`: a ``TanhNormal`` actor squashed into the action box and storing the
-  log-probability of each action it takes (PPO's ratio needs it, and so does NSD-RL's importance
-  weighting), a value network, generalised advantage estimation (``GAE``, Schulman et al.,
+* :class:`PPOLearner`: a ``TanhNormal`` actor squashed into the action box (a categorical one on a
+  discrete action spec) and storing the log-probability of each action it takes (PPO's ratio needs
+  it, and so does NSD-RL's importance weighting), a value network, generalised advantage estimation (``GAE``, Schulman et al.,
   "High-Dimensional Continuous Control Using Generalized Advantage Estimation", ICLR 2016) and the
   clipped surrogate objective (``ClipPPOLoss``, Schulman et al., "Proximal Policy Optimization
   Algorithms", arXiv:1707.06347, 2017, Eq. 7), one Adam for the actor and one for the critic;
   :meth:`PPOLearner.update` runs ``epochs`` passes of shuffled minibatches over a collected batch.
 
 The change detector sits between the collection and :meth:`PPOLearner.update` (Algorithm 1 of the
-NSD-RL paper, lines 5–20 before line 21), with ``optimizer=learner.optimizers``.
+NSD-RL paper, lines 5–20 before line 21), with ``optimizer=learner.optimizers``. The detection
+benchmark on PPO's layout (``docs/benchmark/ppo_probe.py``) runs the same learner; ``copy.deepcopy``
+of a learner (alone, or with the collector and detectors that hold its actor, in one call) forks
+it: the copy's loss and both Adams act on the copy's actor and critic, with Adam's state carried
+over, so a run can branch at an iteration.
 
 Examples:
     >>> import torch
@@ -36,14 +40,17 @@ Examples:
 """
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule
 from torch import nn
+from torch.distributions import Categorical as CategoricalDist
+from torchrl.data import Bounded, Categorical, OneHot
 from torchrl.envs import Compose, EnvBase, SerialEnv, StepCounter, Transform, TransformedEnv
-from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.modules import MLP, OneHotCategorical, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
@@ -79,7 +86,8 @@ class PPOLearner:
 
     Args:
         env: the (batched) training env; its ``"observation"`` is a flat vector and its action
-            spec a box (``Bounded``), e.g. :func:`gym_pendulum`.
+            spec a box (``Bounded``: a ``TanhNormal`` actor), e.g. :func:`gym_pendulum`, or
+            discrete (``OneHot`` / ``Categorical``: a categorical actor on the MLP's logits).
         lr: Adam's learning rate for actor and critic (kept for the whole run; 3e-4 is PPO's
             usual value).
         gamma, lmbda: GAE's discount and λ (γ = 0.9 is the usual choice for Pendulum).
@@ -104,28 +112,59 @@ class PPOLearner:
         gamma, lmbda = check_probability("gamma", gamma), check_probability("lmbda", lmbda)
         clip_epsilon = check_probability("clip_epsilon", clip_epsilon)
         cells = [check_positive_int("hidden", h) for h in hidden]
-        action_spec = env.action_spec_unbatched
+        self._hyper = dict(lr=lr, gamma=gamma, lmbda=lmbda, clip_epsilon=clip_epsilon)
+        spec = env.action_spec_unbatched
         n_obs = int(env.observation_spec["observation"].shape[-1])
-        n_act = int(action_spec.shape[-1])
-        actor_net = nn.Sequential(
-            MLP(in_features=n_obs, out_features=n_act, num_cells=cells, activation_class=nn.Tanh),
-            AddStateIndependentNormalScale(n_act),
-        )
-        self.actor = ProbabilisticActor(
-            TensorDictModule(actor_net, in_keys=["observation"], out_keys=["loc", "scale"]),
-            in_keys=["loc", "scale"],
-            distribution_class=TanhNormal,
-            distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
-            return_log_prob=True,
-            spec=env.action_spec,
-        )
+        if isinstance(spec, (OneHot, Categorical)):  # discrete actions: a categorical head on the logits
+            n = int(spec.space.n)
+            self.actor = ProbabilisticActor(
+                TensorDictModule(MLP(in_features=n_obs, out_features=n, num_cells=cells, activation_class=nn.Tanh),
+                                 in_keys=["observation"], out_keys=["logits"]),
+                in_keys=["logits"], distribution_class=OneHotCategorical if isinstance(spec, OneHot) else CategoricalDist,
+                return_log_prob=True, spec=env.action_spec,
+            )
+        elif isinstance(spec, Bounded) and spec.domain == "continuous":
+            n_act = int(spec.shape[-1])
+            actor_net = nn.Sequential(
+                MLP(in_features=n_obs, out_features=n_act, num_cells=cells, activation_class=nn.Tanh),
+                AddStateIndependentNormalScale(n_act),
+            )
+            self.actor = ProbabilisticActor(
+                TensorDictModule(actor_net, in_keys=["observation"], out_keys=["loc", "scale"]),
+                in_keys=["loc", "scale"],
+                distribution_class=TanhNormal,
+                distribution_kwargs={"low": spec.space.low, "high": spec.space.high},
+                return_log_prob=True,
+                spec=env.action_spec,
+            )
+        else:
+            raise ValueError(f"PPOLearner needs a bounded continuous or a discrete action spec, got {type(spec).__name__}")
         self.critic = ValueOperator(
             MLP(in_features=n_obs, out_features=1, num_cells=cells, activation_class=nn.Tanh), in_keys=["observation"])
-        self.gae = GAE(gamma=gamma, lmbda=lmbda, value_network=self.critic)
-        self.loss = ClipPPOLoss(self.actor, self.critic, clip_epsilon=clip_epsilon, entropy_bonus=False,
+        self._build()
+        self.steps = 0  # Adam steps taken so far (of each optimizer)
+
+    def _build(self) -> None:
+        """GAE, the clipped loss and the two Adams on ``self.actor`` and ``self.critic``."""
+        h = self._hyper
+        self.gae = GAE(gamma=h["gamma"], lmbda=h["lmbda"], value_network=self.critic)
+        self.loss = ClipPPOLoss(self.actor, self.critic, clip_epsilon=h["clip_epsilon"], entropy_bonus=False,
                                 normalize_advantage=True, loss_critic_type="l2")
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=lr)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=lr)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=h["lr"])
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=h["lr"])
+
+    def __deepcopy__(self, memo):
+        # ClipPPOLoss keeps the actor's parameters as its own functional copies: a plain deepcopy would
+        # leave the copied loss training tensors that the copied actor never reads
+        new = object.__new__(type(self))
+        memo[id(self)] = new
+        new.epochs, new.minibatch, new.steps, new._hyper = self.epochs, self.minibatch, self.steps, dict(self._hyper)
+        new.actor = copy.deepcopy(self.actor, memo)
+        new.critic = copy.deepcopy(self.critic, memo)
+        new._build()
+        new.actor_opt.load_state_dict(copy.deepcopy(self.actor_opt.state_dict(), memo))
+        new.critic_opt.load_state_dict(copy.deepcopy(self.critic_opt.state_dict(), memo))
+        return new
 
     @property
     def optimizers(self) -> list[torch.optim.Optimizer]:
@@ -154,4 +193,5 @@ class PPOLearner:
                 self.actor_opt.step()
                 self.critic_opt.step()
                 steps += 1
+        self.steps += steps
         return steps
