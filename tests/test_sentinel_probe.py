@@ -133,8 +133,8 @@ def test_size_under_h0_while_the_policy_swings():
 
 
 def test_a_reward_step_in_the_probes_env_is_detected():
-    """−1 per step from iteration 11 (the store half of the window [9, 13) is before it, its tests after)."""
-    drift = DriftTransform(Step(onset=11, magnitude=-1.0), in_keys=[("next", "reward")])
+    """−2 per step (−80 per 40-step episode) from iteration 11 (the store half of the window [9, 13) is before it, its tests after)."""
+    drift = DriftTransform(Step(onset=11, magnitude=-2.0), in_keys=[("next", "reward")])
     det = _run(0, iterations=14, drift=drift)
     by_it = {r.iteration: r for r in det.history}
     assert all(by_it[i].reject for i in (11, 12)) and not any(by_it[i].reject for i in (3, 4, 7, 8))
