@@ -49,6 +49,7 @@ import math
 import statistics
 import time
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -68,13 +69,50 @@ from torchrl_nsd.experiments.benchmark.ppo import PPOLearner
 from sentinel import parse_seeds, rate  # docs/benchmark/sentinel.py, beside this script
 
 K_WINDOW, K_ALARM, NEVER, WITHIN, ALPHA, B, REARM = 10, 3, 10**6, 20, 0.05, 1000, 50
-ACT, FORK, RAMP_ONSET, STEP_ONSET, END = 20, 100, 100, 110, 140
-# each drift branch runs to its onset + WITHIN (all its first alarms that count), the control to END
-BRANCH_END = {"control": END, "ramp": RAMP_ONSET + WITHIN + 1, "gravity": STEP_ONSET + WITHIN + 1,
-              "actuator": STEP_ONSET + WITHIN + 1}
 N_ENVS, FRAMES, PROBE_ENVS = 4, 64, 16
 BRANCHES = ("control", "ramp", "gravity", "actuator")
-ONSETS = {"ramp": RAMP_ONSET, "gravity": STEP_ONSET, "actuator": STEP_ONSET}
+RUNS_PER_TRUNK = 5  # run seed s continues trunk seed s // RUNS_PER_TRUNK (with --trunk-iterations > 0)
+
+
+@dataclass(frozen=True)
+class Design:
+    """The iterations of one design: a trunk of T0 iterations with no detector (T0 = 0: none), then
+    the detectors armed at ACT = T0 + 20, the fork at FORK = T0 + 100, the ramp at FORK (the first
+    iteration of a 2k window), the steps at FORK + 10 (the first of a test half), the control to
+    FORK + 40 and each drift branch to its onset + WITHIN."""
+
+    trunk: int = 300
+    epochs: int = 10
+
+    def __post_init__(self):
+        if isinstance(self.trunk, bool) or not isinstance(self.trunk, int) or self.trunk < 0:
+            raise ValueError(f"trunk iterations must be an int >= 0, got {self.trunk!r}")
+        if isinstance(self.epochs, bool) or not isinstance(self.epochs, int) or self.epochs < 1:
+            raise ValueError(f"epochs must be an int >= 1, got {self.epochs!r}")
+
+    act = property(lambda self: self.trunk + 20)
+    fork = property(lambda self: self.trunk + 100)
+    ramp_onset = property(lambda self: self.fork)
+    step_onset = property(lambda self: self.fork + K_WINDOW)
+    end = property(lambda self: self.fork + 4 * K_WINDOW)
+
+    @property
+    def onsets(self):
+        return {"ramp": self.ramp_onset, "gravity": self.step_onset, "actuator": self.step_onset}
+
+    @property
+    def branch_end(self):
+        return {"control": self.end, **{b: onset + WITHIN + 1 for b, onset in self.onsets.items()}}
+
+    def trunk_seed(self, seed):
+        return seed // RUNS_PER_TRUNK if self.trunk else seed
+
+    def as_dict(self):
+        return {"trunk_iterations": self.trunk, "epochs": self.epochs}
+
+
+# the saved runs of the first version of this page (no "design" entry): no trunk, 2 epochs
+FIRST_DESIGN = Design(trunk=0, epochs=2)
 PARAMETER_CHANGES = {"gravity": ("g", 2.5), "actuator": ("max_torque", -1.0)}
 PROBE_SEED_OFFSET = 1 << 20
 CALIBRATION = Path(__file__).with_name("calibration.json")
@@ -94,11 +132,11 @@ class RecordingProbe(SentinelProbe):
         return td
 
 
-def pendulum(num_envs, seed, *, episode_reward=False):
+def pendulum(num_envs, seed, *, ramp_onset, episode_reward=False):
     """A VectorPendulumEnv with the ramp's DriftTransform on the observed velocity, off (scale 0);
     ``episode_reward``: a RewardSum too (the learner's return, read where episodes end)."""
     base = VectorPendulumEnv(num_envs=num_envs, max_steps=200, seed=seed)
-    ramp = DriftTransform(ClampedRamp(onset=RAMP_ONSET, slope=0.2, duration=20), in_keys="observation", index=2,
+    ramp = DriftTransform(ClampedRamp(onset=ramp_onset, slope=0.2, duration=20), in_keys="observation", index=2,
                           scale=0.0)
     env = TransformedEnv(base, ramp)
     if episode_reward:
@@ -113,34 +151,51 @@ def streaming_params():
 
 
 class Loop:
-    """One seed's PPO loop: envs, learner, collector, detectors, and what they recorded."""
+    """One seed's PPO loop: envs, learner, collector, detectors, and what they recorded.
 
-    def __init__(self, seed, horizons, *, detectors=True, envs=N_ENVS, frames=FRAMES):
+    ``detectors=False`` builds the learner alone (a trunk); :meth:`attach` adds the detectors later.
+    A detector counts its own iterations from its first ``step``: ``offset`` is the loop's iteration
+    at that step, added to every iteration the detector records."""
+
+    def __init__(self, seed, horizons, design, *, detectors=True, envs=N_ENVS, frames=FRAMES):
         torch.manual_seed(seed)
-        self.env, base, ramp = pendulum(envs, seed, episode_reward=True)
+        self.design = design
+        self.env, base, ramp = pendulum(envs, seed, ramp_onset=design.ramp_onset, episode_reward=True)
         self.bases, self.ramps, self.changes = [base], [ramp], []
-        self.ppo = PPOLearner(self.env)
-        actor = self.ppo.actor
+        self.ppo = PPOLearner(self.env, epochs=design.epochs, minibatches=4)
         self.detectors = {}
-        if detectors:
-            kw = dict(window=K_WINDOW, activation=ACT, threshold=NEVER, alpha=ALPHA, num_resamples=B, seed=seed,
-                      adaptation=NoAdaptation())
-            for h in horizons:
-                penv, pbase, pramp = pendulum(PROBE_ENVS, seed + PROBE_SEED_OFFSET * (1 + h))
-                self.bases.append(pbase)
-                self.ramps.append(pramp)
-                probe = RecordingProbe(penv, actor, horizon=h)
-                self.detectors[f"probe_H{h}"] = NonStationarityDetector(actor, probe=probe, **kw)
-            self.detectors["nsd_rl"] = NonStationarityDetector(actor, **kw)
-            self.detectors["plain"] = NonStationarityDetector(actor, test="returns", **kw)
-            for name, params in streaming_params().items():
-                self.detectors[name] = StreamingChangeDetector(name, params=params, activation=ACT, rearm_after=REARM,
-                                                               adaptation=NoAdaptation())
-        self.collector = Collector(self.env, actor, frames_per_batch=envs * frames, total_frames=-1,
+        self.offset = 0
+        self.collector = Collector(self.env, self.ppo.actor, frames_per_batch=envs * frames, total_frames=-1,
                                    auto_register_policy_transforms=False)
         self.iteration = 0
         self.returns: list[float] = []  # the learner's mean return of the episodes completed per iteration
         self.times: list[dict] = []  # per iteration: the loop's own time and each detector's
+        if detectors:
+            self.attach(seed, horizons)
+
+    def attach(self, seed, horizons):
+        """The detectors, armed at the design's ACT (in the loop's iterations), probes seeded from ``seed``."""
+        if self.detectors:
+            raise RuntimeError("the detectors are already attached")
+        self.offset = self.iteration
+        actor = self.ppo.actor
+        act = self.design.act - self.offset
+        if act < 0:
+            raise ValueError(f"attached at iteration {self.offset}, after the activation {self.design.act}")
+        kw = dict(window=K_WINDOW, activation=act, threshold=NEVER, alpha=ALPHA, num_resamples=B, seed=seed,
+                  adaptation=NoAdaptation())
+        for h in horizons:
+            penv, pbase, pramp = pendulum(PROBE_ENVS, seed + PROBE_SEED_OFFSET * (1 + h),
+                                          ramp_onset=self.design.ramp_onset)
+            self.bases.append(pbase)
+            self.ramps.append(pramp)
+            probe = RecordingProbe(penv, actor, horizon=h)
+            self.detectors[f"probe_H{h}"] = NonStationarityDetector(actor, probe=probe, **kw)
+        self.detectors["nsd_rl"] = NonStationarityDetector(actor, **kw)
+        self.detectors["plain"] = NonStationarityDetector(actor, test="returns", **kw)
+        for name, params in streaming_params().items():
+            self.detectors[name] = StreamingChangeDetector(name, params=params, activation=act, rearm_after=REARM,
+                                                           adaptation=NoAdaptation())
 
     def set_clocks(self):
         for tr in self.ramps:
@@ -179,25 +234,54 @@ class Loop:
                 tr.scale.fill_(1.0)
         elif branch in PARAMETER_CHANGES:
             name, offset = PARAMETER_CHANGES[branch]
-            self.changes.append(EnvParameterDrift(name, Step(onset=STEP_ONSET, magnitude=offset)))
+            self.changes.append(EnvParameterDrift(name, Step(onset=self.design.step_onset, magnitude=offset)))
 
     def record(self):
         out = {"returns": list(self.returns), "times": self.times, "rows": {}, "alarms": {}, "fed": {}, "probe": {}}
+        o, act = self.offset, self.design.act
         for name, det in self.detectors.items():
             if isinstance(det, StreamingChangeDetector):
-                out["alarms"][name] = list(det.detections)
-                out["fed"][name] = sum(r.value is not None for r in det.schedule.history if r.iteration >= ACT)
+                out["alarms"][name] = [a + o for a in det.detections]
+                out["fed"][name] = sum(r.value is not None for r in det.schedule.history if r.iteration + o >= act)
             else:
-                out["rows"][name] = [(h.iteration, not h.degenerate and h.skipped is None, bool(h.reject))
+                out["rows"][name] = [(h.iteration + o, not h.degenerate and h.skipped is None, bool(h.reject))
                                      for h in det.schedule.history if h.role == "test"]
                 if det.probe is not None:
                     out["probe"][name] = list(det.probe.means)
         return out
 
 
-def run_seed(seed, horizons):
-    loop = Loop(seed, horizons)
-    while loop.iteration < FORK:
+class Trunks:
+    """The learners trained alone for the design's T0 iterations, one per trunk seed, kept in memory.
+
+    Not on disk: the loop (envs mid-episode, collector, learner) does not pickle (a weakref in it), so
+    a process that runs seeds owns whole trunk groups (seeds 0-9: trunks 0 and 1)."""
+
+    def __init__(self, design):
+        self.design, self.loops = design, {}
+
+    def get(self, trunk_seed):
+        if trunk_seed not in self.loops:
+            loop = Loop(trunk_seed, (), self.design, detectors=False)
+            t0 = time.perf_counter()
+            while loop.iteration < self.design.trunk:
+                loop.step()
+            print(f"trunk {trunk_seed}: {self.design.trunk} iterations in {time.perf_counter() - t0:.0f} s", flush=True)
+            self.loops[trunk_seed] = loop
+        return self.loops[trunk_seed]
+
+
+def run_seed(seed, horizons, design, trunks=None):
+    """One run seed: its trunk continued (or, with T0 = 0, a fresh loop), the detectors attached, to
+    the fork, then the four branches."""
+    if design.trunk:
+        loop = (trunks or Trunks(design)).get(design.trunk_seed(seed)).fork()
+        torch.manual_seed(seed)
+        loop.bases[0].set_seed(seed)  # the learner env's generator: this run's own
+        loop.attach(seed, horizons)
+    else:
+        loop = Loop(seed, horizons, design)
+    while loop.iteration < design.fork:
         loop.step()
     trunk_rng = torch.get_rng_state()
     out = {}
@@ -205,17 +289,18 @@ def run_seed(seed, horizons):
         torch.set_rng_state(trunk_rng)
         b = loop.fork()
         b.apply(branch)
-        while b.iteration < BRANCH_END[branch]:
+        while b.iteration < design.branch_end[branch]:
             b.step()
         out[branch] = b.record()
     return out
 
 
 # -- the report ------------------------------------------------------------------------------------
-def replay_alarms(rows, activation=None):
-    """The K = 3 windowed CUSUM over recorded tests, re-armed REARM iterations after each alarm."""
+def replay_alarms(rows, activation):
+    """The K = 3 windowed CUSUM over recorded tests, armed at ``activation``, re-armed REARM iterations
+    after each alarm."""
     det, alarms, resume = WindowedCUSUM(K_WINDOW, K_ALARM), [], None
-    det.activate(ACT if activation is None else activation)
+    det.activate(activation)
     for i, tested, reject in rows:
         if resume is not None:
             if i < resume:
@@ -232,24 +317,57 @@ def pct(p):
     return f"{100 * p:5.1f}" if p == p else "  nan"
 
 
-def report(runs, seeds):
+def _mean(xs):
+    xs = [x for x in xs if x == x]
+    return statistics.fmean(xs) if xs else math.nan
+
+
+def _sd(xs):
+    xs = [x for x in xs if x == x]
+    return statistics.stdev(xs) if len(xs) > 1 else 0.0
+
+
+def report(runs, seeds, design):
     S = len(seeds)
+    ACT, FORK, END, T0 = design.act, design.fork, design.end, design.trunk
+    ONSETS = design.onsets
     ctrl = [runs[s]["control"] for s in seeds]
     dets = list(ctrl[0]["rows"]) + list(ctrl[0]["alarms"])
-    print(f"seeds {seeds[0]}..{seeds[-1]} ({S}); PPO (Adam 3e-4, 2 x 4 minibatches) on {N_ENVS} x {FRAMES} frames, "
-          f"200-step lockstep episodes; k = {K_WINDOW}, alpha = {ALPHA}, B = {B}, armed at {ACT}; fork at {FORK}; "
-          f"ramp at {RAMP_ONSET}, gravity / actuator steps at {STEP_ONSET}; {END} iterations")
+    trunk_seeds = sorted({design.trunk_seed(s) for s in seeds})
+    print(f"seeds {seeds[0]}..{seeds[-1]} ({S}); PPO (Adam 3e-4, {design.epochs} epochs x 4 minibatches) on {N_ENVS} x "
+          f"{FRAMES} frames, 200-step lockstep episodes; k = {K_WINDOW}, alpha = {ALPHA}, B = {B}, armed at {ACT}; "
+          f"fork at {FORK}; ramp at {design.ramp_onset}, gravity / actuator steps at {design.step_onset}; {END} iterations")
+    if T0:
+        print(f"trunk: {T0} iterations of the learner alone per trunk seed; run seed s continues trunk s // "
+              f"{RUNS_PER_TRUNK}: trunks {trunk_seeds}")
 
     print("\nthe learner's mean return (episodes completed in the block's iterations), control runs, mean over seeds")
-    for lo in range(0, END, 20):
-        vals = [statistics.fmean([r for r in c["returns"][lo:lo + 20] if r == r]) for c in ctrl]
-        print(f"  iterations {lo:3d}-{lo + 19:3d}: {statistics.fmean(vals):8.1f}  (sd over seeds {statistics.stdev(vals) if S > 1 else 0:.1f})")
+    step = 50 if T0 >= 100 else 20
+    blocks = [(lo, lo + step) for lo in range(0, T0, step)] + [(lo, lo + 20) for lo in range(T0, END, 20)]
+    for lo, hi in blocks:
+        vals = [_mean(c["returns"][lo:hi]) for c in ctrl]
+        print(f"  iterations {lo:3d}-{hi - 1:3d}: {_mean(vals):8.1f}  (sd over seeds {_sd(vals):.1f})")
+    if T0:
+        print(f"the trunks' return at T0 = {T0} (mean of iterations {T0 - 25}-{T0 - 1}) and each branch's return in the "
+              f"{WITHIN} iterations before and from its onset (mean over its runs)")
+        for t in trunk_seeds:
+            mine = [s for s in seeds if design.trunk_seed(s) == t]
+            line = f"  trunk {t}: {_mean(runs[mine[0]]['control']['returns'][T0 - 25:T0]):8.1f};"
+            for branch in BRANCHES:
+                onset = ONSETS.get(branch, design.step_onset)
+                before = _mean([_mean(runs[s][branch]["returns"][onset - WITHIN:onset]) for s in mine])
+                after = _mean([_mean(runs[s][branch]["returns"][onset:onset + WITHIN]) for s in mine])
+                line += f"  {branch} {before:7.1f} -> {after:7.1f}"
+            print(line + f"  (runs {mine})")
     for name in ctrl[0]["probe"]:
         h = [c["probe"][name] for c in ctrl]
-        its = [i for i in range(ACT, END)]
-        m = [statistics.fmean(x[j] for x in h) for j in range(len(its))]
+        m = [statistics.fmean(x[j] for x in h) for j in range(END - ACT)]
         print(f"  {name}: mean sentinel return J_H of the frozen copy, iterations {ACT}-{FORK - 1}: "
               f"{statistics.fmean(m[:FORK - ACT]):.1f}; {FORK}-{END - 1}: {statistics.fmean(m[FORK - ACT:]):.1f}")
+        for branch, onset in ONSETS.items():
+            hb = [runs[s][branch]["probe"][name] for s in seeds]
+            mb = [statistics.fmean(x[j] for x in hb) for j in range(onset - ACT, onset - ACT + WITHIN)]
+            print(f"    {branch}: J_H in iterations {onset}-{onset + WITHIN - 1}: {statistics.fmean(mb):.1f}")
 
     print("\nsize: tests with no change (the trunk before the fork, the control branch after it)")
     head = f"{'detector':14} {'H0 tests':>8} {'tested%':>8} {'reject%':>8} {'± SE':>6}   (alpha = 5 %)"
@@ -282,7 +400,7 @@ def report(runs, seeds):
           f"{WITHIN} iterations (first alarm in [i*, i* + {WITHIN}]), median delay")
 
     def alarms_of(rec, det):
-        return replay_alarms(rec["rows"][det]) if det in rec["rows"] else rec["alarms"][det]
+        return replay_alarms(rec["rows"][det], ACT) if det in rec["rows"] else rec["alarms"][det]
 
     head = f"{'detector':14} {'FA/1000':>7} " + " ".join(f"{b + ' FA<i* / det / delay':>30}" for b in ONSETS)
     print(head + "\n" + "-" * len(head))
@@ -301,6 +419,10 @@ def report(runs, seeds):
         print(f"  {det} first alarms: " + "; ".join(
             f"{b} {[(alarms_of(runs[s][b], det) or [None])[0] for s in seeds]}" for b in BRANCHES))
 
+    if T0:
+        trunk_loop = [t["loop"] for c in ctrl for t in c["times"][:T0]]
+        print(f"\nthe trunks' loop (collection + update, no detector): median {1000 * statistics.median(trunk_loop):.1f} ms "
+              f"per iteration")
     print("\ncost: median over armed iterations of detector.step's time / (collection + PPO update + detector.step); "
           "control runs")
     for det in dets:
@@ -312,17 +434,18 @@ def report(runs, seeds):
 
 
 # -- the learning curve and the layouts ------------------------------------------------------------
-def curve(seeds, iterations):
+def curve(seeds, iterations, design):
     for seed in seeds:
-        loop = Loop(seed, (), detectors=False)
+        loop = Loop(seed, (), design, detectors=False)
         while loop.iteration < iterations:
             loop.step()
         blocks = [statistics.fmean([r for r in loop.returns[lo:lo + 25] if r == r]) for lo in range(0, iterations, 25)]
         print(f"seed {seed}: mean return per 25 iterations: " + " ".join(f"{b:.0f}" for b in blocks), flush=True)
 
 
-def layout_runs(iterations=40):
-    """Tested % of the probe detector (and NSD-RL's defaults) per collector layout, PPO learning, one run each."""
+def layout_runs(iterations=40, design=FIRST_DESIGN):
+    """Tested % of the probe detector (and NSD-RL's defaults) per collector layout, PPO learning, one run each
+    (measured at the first design's 2 epochs, armed at 20)."""
     from torchrl.envs import GymEnv, SerialEnv, StepCounter
 
     def cartpole(n, seed):
@@ -331,18 +454,18 @@ def layout_runs(iterations=40):
         return env
 
     specs = {
-        "a: 4 x 64, lockstep": dict(make=lambda n, s: pendulum(n, s)[0], envs=4, frames=64, reset=False),
-        "b: 64 x 24, lockstep": dict(make=lambda n, s: pendulum(n, s)[0], envs=64, frames=24, reset=False),
-        "c: 1 x 256": dict(make=lambda n, s: pendulum(n, s)[0], envs=1, frames=256, reset=False),
+        "a: 4 x 64, lockstep": dict(make=lambda n, s: pendulum(n, s, ramp_onset=design.ramp_onset)[0], envs=4, frames=64, reset=False),
+        "b: 64 x 24, lockstep": dict(make=lambda n, s: pendulum(n, s, ramp_onset=design.ramp_onset)[0], envs=64, frames=24, reset=False),
+        "c: 1 x 256": dict(make=lambda n, s: pendulum(n, s, ramp_onset=design.ramp_onset)[0], envs=1, frames=256, reset=False),
         "d: CartPole 16 x 100, reset each batch": dict(make=cartpole, envs=16, frames=100, reset=True),
     }
     print(f"{'layout':40} {'detector':14} {'tests':>5} {'tested %':>8} {'episodes per test':>18} {'s/iter':>7}")
     for name, spec in specs.items():
         torch.manual_seed(0)
         env = spec["make"](spec["envs"], 0)
-        ppo = PPOLearner(env)
+        ppo = PPOLearner(env, epochs=design.epochs, minibatches=4)
         probe = SentinelProbe(spec["make"](PROBE_ENVS, PROBE_SEED_OFFSET), ppo.actor, horizon=50)
-        kw = dict(window=K_WINDOW, activation=ACT, threshold=NEVER, alpha=ALPHA, num_resamples=B,
+        kw = dict(window=K_WINDOW, activation=design.act, threshold=NEVER, alpha=ALPHA, num_resamples=B,
                   adaptation=NoAdaptation())
         dets = {"probe_H50": NonStationarityDetector(ppo.actor, probe=probe, **kw),
                 "nsd_rl": NonStationarityDetector(ppo.actor, **kw)}
@@ -373,29 +496,40 @@ def main():
     ap.add_argument("--curve", action="store_true", help="train the learner alone and print its learning curve")
     ap.add_argument("--iterations", type=int, default=400, help="with --curve")
     ap.add_argument("--layouts", action="store_true", help="tested % of the probe detector per collector layout")
+    ap.add_argument("--epochs", type=int, default=10, help="PPO epochs per batch (4 minibatches each)")
+    ap.add_argument("--trunk-iterations", type=int, default=300,
+                    help="T0: iterations of the learner alone per trunk seed (run seed s continues trunk s // "
+                         f"{RUNS_PER_TRUNK}); 0: no trunk, each seed its own loop from iteration 0")
     args = ap.parse_args()
     torch.set_num_threads(1)
     logging.getLogger("torchrl_nsd").setLevel(logging.ERROR)
     warnings.simplefilter("ignore")
     t0 = time.perf_counter()
+    design = Design(trunk=args.trunk_iterations, epochs=args.epochs)
     if args.curve:
-        curve(parse_seeds(args.seeds), args.iterations)
+        curve(parse_seeds(args.seeds), args.iterations, design)
     elif args.layouts:
         layout_runs()
     else:
         if args.load:
-            runs = {}
+            runs, designs = {}, set()
             for p in args.load.split(","):
-                runs.update(torch.load(p, weights_only=False)["runs"])
+                saved = torch.load(p, weights_only=False)
+                designs.add(tuple(sorted(saved.get("design", FIRST_DESIGN.as_dict()).items())))
+                runs.update(saved["runs"])
+            if len(designs) != 1:
+                raise ValueError(f"the files {args.load} hold runs of different designs: {sorted(designs)}")
+            d = dict(designs.pop())
+            design = Design(trunk=d["trunk_iterations"], epochs=d["epochs"])
         else:
             horizons = [int(h) for h in args.horizons.split(",")]
-            runs = {}
+            runs, trunks = {}, Trunks(design)
             for seed in parse_seeds(args.seeds):
-                runs[seed] = run_seed(seed, horizons)
+                runs[seed] = run_seed(seed, horizons, design, trunks)
                 print(f"seed {seed} done at {time.perf_counter() - t0:.0f} s", flush=True)
                 if args.save:
-                    torch.save({"runs": runs}, args.save)
-        report(runs, sorted(runs))
+                    torch.save({"design": design.as_dict(), "runs": runs}, args.save)
+        report(runs, sorted(runs), design)
     print(f"\nwall time {time.perf_counter() - t0:.0f} s")
 
 
