@@ -1,25 +1,33 @@
 """Detection while PPO learns, in PPO's usual layout: a sentinel probe beside NSD-RL and the plain tests.
 
 Usage (see docs/benchmark/ppo_probe.md for the measured numbers):
-    PYTHONPATH=. python docs/benchmark/ppo_probe.py --seeds 0-9 --save a.pt     # the runs
+    PYTHONPATH=. python docs/benchmark/ppo_probe.py --seeds 0-9 --save a.pt     # the runs (trunks 0, 1)
+    PYTHONPATH=. python docs/benchmark/ppo_probe.py --seeds 10-19 --save b.pt   # (trunks 2, 3)
     PYTHONPATH=. python docs/benchmark/ppo_probe.py --load a.pt,b.pt           # the tables, from saved runs
     PYTHONPATH=. python docs/benchmark/ppo_probe.py --curve --seeds 0 --iterations 400   # the learner alone
     PYTHONPATH=. python docs/benchmark/ppo_probe.py --layouts                  # tested % per layout
+    ... --epochs 2 --trunk-iterations 0                                        # the page's first design
 
 The learner (:class:`~torchrl_nsd.experiments.benchmark.ppo.PPOLearner`): TorchRL ClipPPOLoss + GAE,
-a TanhNormal actor and a value net, one Adam at 3e-4 throughout (no regime learning rate), 2 epochs
-x 4 minibatches per batch, on ``VectorPendulumEnv(num_envs=4, max_steps=200)`` with a ``Collector``
-of 256 frames per batch and no ``reset_at_each_iter``: layout (a), 200-step episodes spanning 64-step
-batches in lockstep (4 episodes end in about one batch in three).
+a TanhNormal actor and a value net, one Adam at 3e-4 throughout (no regime learning rate), ``--epochs``
+(default 10, PPO's usual setting, Schulman et al. 2017, arXiv:1707.06347) x 4 minibatches per batch,
+on ``VectorPendulumEnv(num_envs=4, max_steps=200)`` with a ``Collector`` of 256 frames per batch and
+no ``reset_at_each_iter``: layout (a), 200-step episodes spanning 64-step batches in lockstep (4
+episodes end in about one batch in three).
 
-Per seed one trunk runs iterations 0 .. FORK - 1 with no change; at FORK it is forked
+A competent trunk (``--trunk-iterations T0``, default 300): per trunk seed t, a learner trained alone
+(no detector) for T0 iterations, kept in memory. Run seed s continues trunk s // 5 (seeds 0-19: trunks
+0-3; the 5 runs of a trunk share its policy up to T0): a ``copy.deepcopy`` of the trunk's loop, torch
+and the learner env's generator re-seeded with s, the detectors attached (their probes' envs seeded
+from s), armed at ACT = T0 + 20. The run goes on to FORK = T0 + 100, where it is forked
 (``copy.deepcopy`` of the whole loop, torch's RNG state restored for each branch) into four branches,
-the control run to END, each drift branch to its onset + WITHIN: ``control`` (no change), ``ramp``
-(the paper's ramp e = 0.2, c = 20 on the observed velocity from RAMP_ONSET, Eq. 28-29: a
-DriftTransform + ClampedRamp), ``gravity`` (g 10 -> 12.5 at
-STEP_ONSET) and ``actuator`` (max_torque 2 -> 1 at STEP_ONSET), both through EnvParameterDrift. Every
-change is applied to the probe's env too (its own transform and parameter drift, set to the same
-iteration before each collection).
+the control run to END = FORK + 40, each drift branch to its onset + WITHIN: ``control`` (no change),
+``ramp`` (the paper's ramp e = 0.2, c = 20 on the observed velocity from FORK, the first iteration of
+a 2k window, Eq. 28-29: a DriftTransform + ClampedRamp), ``gravity`` (g 10 -> 12.5 at FORK + 10, the
+first iteration of a test half) and ``actuator`` (max_torque 2 -> 1 at FORK + 10), both through
+EnvParameterDrift. Every change is applied to the probe's env too (its own transform and parameter
+drift, set to the same iteration before each collection). ``--trunk-iterations 0``: no trunk, each
+seed its own loop from iteration 0 (armed at 20, fork at 100).
 
 The detectors, on the same runs, none adapting (``adaptation=NoAdaptation()``: an alarm changes
 nothing), armed at ACT, k = 10, alpha = 0.05, B = 1000:
