@@ -344,7 +344,8 @@ def report(runs, seeds, design):
     trunk_seeds = sorted({design.trunk_seed(s) for s in seeds})
     print(f"seeds {seeds[0]}..{seeds[-1]} ({S}); PPO (Adam 3e-4, {design.epochs} epochs x 4 minibatches) on {N_ENVS} x "
           f"{FRAMES} frames, 200-step lockstep episodes; k = {K_WINDOW}, alpha = {ALPHA}, B = {B}, armed at {ACT}; "
-          f"fork at {FORK}; ramp at {design.ramp_onset}, gravity / actuator steps at {design.step_onset}; {END} iterations")
+          f"fork at {FORK}; ramp at {design.ramp_onset}, gravity / actuator steps at {design.step_onset}; "
+          f"{END} iterations")
     if T0:
         print(f"trunk: {T0} iterations of the learner alone per trunk seed; run seed s continues trunk s // "
               f"{RUNS_PER_TRUNK}: trunks {trunk_seeds}")
@@ -356,8 +357,8 @@ def report(runs, seeds, design):
         vals = [_mean(c["returns"][lo:hi]) for c in ctrl]
         print(f"  iterations {lo:3d}-{hi - 1:3d}: {_mean(vals):8.1f}  (sd over seeds {_sd(vals):.1f})")
     if T0:
-        print(f"the trunks' return at T0 = {T0} (mean of iterations {T0 - 25}-{T0 - 1}) and each branch's return in the "
-              f"{WITHIN} iterations before and from its onset (mean over its runs)")
+        print(f"the trunks' return at T0 = {T0} (mean of iterations {T0 - 25}-{T0 - 1}) and each branch's return "
+              f"in the {WITHIN} iterations before and from its onset (mean over its runs)")
         for t in trunk_seeds:
             mine = [s for s in seeds if design.trunk_seed(s) == t]
             line = f"  trunk {t}: {_mean(runs[mine[0]]['control']['returns'][T0 - 25:T0]):8.1f};"
@@ -429,8 +430,8 @@ def report(runs, seeds, design):
 
     if T0:
         trunk_loop = [t["loop"] for c in ctrl for t in c["times"][:T0]]
-        print(f"\nthe trunks' loop (collection + update, no detector): median {1000 * statistics.median(trunk_loop):.1f} ms "
-              f"per iteration")
+        print(f"\nthe trunks' loop (collection + update, no detector): median "
+              f"{1000 * statistics.median(trunk_loop):.1f} ms per iteration")
     print("\ncost: median over armed iterations of detector.step's time / (collection + PPO update + detector.step); "
           "control runs")
     for det in dets:
