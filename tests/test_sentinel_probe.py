@@ -173,3 +173,17 @@ def test_refusals():
         SentinelProbe(VectorPendulumEnv(num_envs=4, max_steps=50, seed=1), actor, horizon=1)
     with pytest.raises(ValueError, match="regime_lr"):
         NonStationarityDetector(actor, regime_lr="paper")
+
+
+def test_a_probe_whose_returns_are_all_equal_says_so():
+    """A probe whose every episode returns the same (here a reward of 1 per step, as CartPole once it survives
+    the probe's horizon) cannot see a change: the detector warns instead of testing silently."""
+    actor = _actor()
+    probe = SentinelProbe(VectorPendulumEnv(num_envs=4, max_steps=50, seed=1), actor, horizon=5)
+    rollout = probe.rollout
+    probe.rollout = lambda: rollout().set(("next", "reward"), torch.ones(4, 5, 1))  # 1 per step, as CartPole
+    det = NonStationarityDetector(actor, window=2, activation=1, num_resamples=50, probe=probe)
+    batch = VectorPendulumEnv(num_envs=2, max_steps=50, seed=2).rollout(3, actor)
+    with pytest.warns(UserWarning, match="returned 5 .*longer horizon"):
+        for _ in range(4):
+            det.step(batch)

@@ -443,7 +443,15 @@ class NonStationarityDetector(_EpisodeHook):
         history = self.schedule.history
         if store and (not history or history[-1].role != "store"):
             self.probe.refresh(self.iteration)  # both batches of every test of the window: one frozen policy
-        return self.probe.rollout()
+        td = self.probe.rollout()
+        returns = self._episode_returns(td)
+        if returns is not None and float(returns.max() - returns.min()) <= 1e-6 * max(1.0, float(returns.abs().max())):
+            self._warn_once("probe_flat", (
+                f"NSD-RL iteration {self.iteration}: every one of the probe's {returns.numel()} episodes returned "
+                f"{float(returns[0]):g} (e.g. a policy that survives the whole horizon of {self.probe.horizon} steps "
+                "with a reward per step): identical returns cannot show a change; give the probe a longer horizon"
+            ), stacklevel=6)
+        return td
 
     def _few(self, n: int) -> list[tuple[str, str]]:
         """The warning of a stored or tested batch with fewer than :data:`FEW_EPISODES` episodes."""
