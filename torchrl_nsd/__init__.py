@@ -55,7 +55,7 @@ from .engines import (
     make_policy,  # deprecated name of make_mlp_policy
     make_task_env,
 )
-from .hooks import IterationRecorder, NonStationarityDetector, RNGStateHook, StreamingChangeDetector
+from .hooks import ConformalChangeDetector, IterationRecorder, NonStationarityDetector, RNGStateHook, StreamingChangeDetector
 
 guard_weight_sync_finalizer()  # a script with a multi-process torchrl collector exits (see _torchrl_compat)
 
@@ -65,6 +65,7 @@ __all__ = [
     "ADWINDetector",
     "BootstrapTestResult",
     "ChangeTestResult",
+    "ConformalChangeDetector",
     "ClampedRamp",
     "Constant",
     "DriftClockHook",

@@ -176,6 +176,10 @@ class SentinelProbe:
         env: a batched TorchRL env (``batch_size == [m]``, ``m >= 2``) of the learner's task.
         policy: the learner's actor; the frozen copy is ``copy.deepcopy(policy)``.
         horizon: steps per sentinel episode (the estimand's horizon H).
+        copies: frozen copies held at once, each acting on its own contiguous share of the ``m``
+            envs (:meth:`lane_rows`), each re-taken on its own (``refresh(lane=j)``): the staggered
+            lanes of :class:`~torchrl_nsd.hooks.ConformalChangeDetector`. NSD-RL's windowed test
+            needs one (the default).
         sentinel_key: where the rollout's per-step flag (all ``True``) is written.
 
     Examples:
@@ -197,7 +201,7 @@ class SentinelProbe:
         True
     """
 
-    def __init__(self, env, policy, *, horizon: int, sentinel_key=SENTINEL_KEY) -> None:
+    def __init__(self, env, policy, *, horizon: int, copies: int = 1, sentinel_key=SENTINEL_KEY) -> None:
         from .._validation import check_positive_int
 
         batch = tuple(getattr(env, "batch_size", ()))
@@ -209,7 +213,12 @@ class SentinelProbe:
             )
         self.env = env
         self.policy = policy
+        self.copies = check_positive_int("copies", copies)
+        if self.copies > batch[0]:
+            raise ValueError(f"copies={copies} frozen copies need at least as many envs, the env has {batch[0]}")
         self.frozen = copy.deepcopy(policy).requires_grad_(False)
+        if self.copies > 1:  # one module routing each share of the envs to its copy
+            self.frozen = _LanePolicy([copy.deepcopy(self.frozen) for _ in range(self.copies)], batch[0])
         self.horizon = check_positive_int("horizon", horizon, minimum=2)
         self.sentinel_key = sentinel_key
         self.refreshes = 0  # how many times the copy was re-taken
@@ -222,10 +231,25 @@ class SentinelProbe:
     def num_envs(self) -> int:
         return int(self.env.batch_size[0])
 
+    def lane_rows(self, lane: int) -> slice:
+        """The rows (envs) of the rollout that copy ``lane`` acts in."""
+        if self.copies == 1:
+            if lane != 0:
+                raise IndexError(f"lane {lane} of a probe with one copy")
+            return slice(0, self.num_envs)
+        return self.frozen.rows[lane]
+
     @torch.no_grad()
-    def refresh(self, iteration: int | None = None) -> None:
-        """Copy the live actor's weights into the frozen copy."""
-        self.frozen.load_state_dict(self.policy.state_dict())
+    def refresh(self, iteration: int | None = None, *, lane: int | None = None) -> None:
+        """Copy the live actor's weights into the frozen copy (with ``copies > 1``: into copy ``lane``, or all)."""
+        state = self.policy.state_dict()
+        if self.copies == 1:
+            if lane not in (None, 0):
+                raise IndexError(f"lane {lane} of a probe with one copy")
+            self.frozen.load_state_dict(state)
+        else:
+            for j in range(self.copies) if lane is None else [lane]:
+                self.frozen.lanes[j].load_state_dict(state)
         self.refreshes += 1
 
     @torch.no_grad()
@@ -242,8 +266,28 @@ class SentinelProbe:
         return td
 
     def state_dict(self) -> dict:
-        return {"frozen": self.frozen.state_dict(), "refreshes": self.refreshes}
+        return {"frozen": self.frozen.state_dict(), "refreshes": self.refreshes, "copies": self.copies}
 
     def load_state_dict(self, state: dict) -> None:
+        if int(state.get("copies", 1)) != self.copies:
+            raise ValueError(f"the checkpoint's probe holds {state.get('copies', 1)} copies, this one {self.copies}")
         self.frozen.load_state_dict(state["frozen"])
         self.refreshes = int(state["refreshes"])
+
+
+class _LanePolicy(TensorDictModuleBase):
+    """Frozen copies acting on contiguous shares of a batched env's rows (``lanes[j]`` on ``rows[j]``)."""
+
+    def __init__(self, lanes, num_envs: int) -> None:
+        super().__init__()
+        self.lanes = torch.nn.ModuleList(lanes)
+        bounds = torch.tensor_split(torch.arange(num_envs), len(lanes))
+        self.rows = [slice(int(b[0]), int(b[-1]) + 1) for b in bounds]
+        self.in_keys = list(lanes[0].in_keys)
+        self.out_keys = list(lanes[0].out_keys)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        parts = [lane(tensordict[rows].clone()) for lane, rows in zip(self.lanes, self.rows)]
+        merged = torch.cat([p.select(*self.out_keys) for p in parts], 0)
+        tensordict.update(merged)
+        return tensordict

@@ -21,6 +21,7 @@ from .policy_support import (
     policy_distribution_params,
 )
 from .bootstrap import BootstrapTestResult, bootstrap_mean_test, welch_statistic
+from .conformal import ConformalRule, ConformalSchedule, ConformalShiryaevRoberts, conformal_pvalue
 from .cusum import WindowedCUSUM, arl0, expected_delay, threshold_for_arl0
 from .protocol import DecisionRule, Schedule, ScheduleDriver
 from .record import ScheduleRecord, SkippedTest
@@ -36,6 +37,9 @@ __all__ = [
     "CHANGE_TESTS",
     "CalibrationResult",
     "ChangeTestResult",
+    "ConformalRule",
+    "ConformalSchedule",
+    "ConformalShiryaevRoberts",
     "DecisionRule",
     "MIN_EFFECTIVE_SAMPLE_SIZE",
     "NSDSchedule",
@@ -57,6 +61,7 @@ __all__ = [
     "bootstrap_mean_test",
     "change_test",
     "check_supported_policy",
+    "conformal_pvalue",
     "episode_returns",
     "expected_delay",
     "log_d2_categorical",

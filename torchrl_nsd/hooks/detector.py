@@ -262,6 +262,9 @@ class NonStationarityDetector(_EpisodeHook):
 
             if not isinstance(probe, SentinelProbe):
                 raise ValueError(f"probe must be a SentinelProbe, got {type(probe).__name__}")
+            if probe.copies != 1:
+                raise ValueError(f"the windowed test compares batches of one frozen copy: give it a probe with "
+                                 f"copies=1, not {probe.copies} (several copies are ConformalChangeDetector's lanes)")
             if test is None:
                 test = "sentinel"
             elif test not in ("sentinel", "returns"):
