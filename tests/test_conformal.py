@@ -91,15 +91,16 @@ def _actor(seed=0):
 
 def test_each_copy_acts_on_its_own_rows():
     actor = _actor()
-    probe = SentinelProbe(VectorPendulumEnv(num_envs=6, max_steps=50, seed=1), actor, horizon=4, copies=2)
+    probe = SentinelProbe(VectorPendulumEnv(num_envs=3, max_steps=50, seed=1), actor, horizon=4, copies=2)
+    assert probe._tensor_rollouts is not None  # the fast path, one tensor rollout per copy
     with torch.no_grad():
         for p in actor.parameters():
             p.add_(0.5)
     probe.refresh(lane=1)
     td = probe.rollout()
-    lane0, lane1 = copy.deepcopy(probe.frozen.lanes[0]), copy.deepcopy(actor)
+    lane0, lane1 = copy.deepcopy(probe.lanes[0]), copy.deepcopy(actor)
     obs = td.select("observation").clone()
-    assert probe.lane_rows(0) == slice(0, 3) and probe.lane_rows(1) == slice(3, 6)
+    assert td.batch_size == torch.Size([6, 4]) and probe.lane_rows(1) == slice(3, 6)
     assert torch.allclose(td["loc"][:3], lane0(obs[:3].clone())["loc"])
     assert torch.allclose(td["loc"][3:], lane1(obs[3:].clone())["loc"])
     assert not torch.allclose(td["loc"][:3], lane1(obs[:3].clone())["loc"])
@@ -120,7 +121,7 @@ def _run(seed, *, broken=False, iterations=60, drift=None, target=20.0, lifetime
     actor = _actor(seed)
     states = _swing_states()
     actor.load_state_dict(states[0])
-    probe_env = VectorPendulumEnv(num_envs=16, max_steps=50, seed=100 + seed)
+    probe_env = VectorPendulumEnv(num_envs=8, max_steps=50, seed=100 + seed)
     if drift is not None:
         probe_env = TransformedEnv(probe_env, drift)
     probe = SentinelProbe(probe_env, actor, horizon=30, copies=2)
@@ -143,7 +144,7 @@ def test_false_alarms_while_the_policy_swings():
     held = [len(_run(s, lifetime=40).detections) for s in range(3)]
     broken = [len(_run(s, broken=True, lifetime=40).detections) for s in range(2)]
     assert sum(held) <= 3 * 60 / 20, held  # E[alarms] <= iterations / ARL0 (measured: see the assertion message)
-    assert sum(broken) / 2 >= sum(held) / 3 + 2, (held, broken)  # measured: held [2, 0, 3], broken [5, 5]
+    assert sum(broken) / 2 >= sum(held) / 3 + 2, (held, broken)  # measured: held [2, 1, 2], broken [4, 5]
 
 
 def test_a_reward_step_in_the_probes_env_is_detected():
@@ -166,7 +167,7 @@ def test_checkpoint_round_trip_and_refusals():
     for _ in range(2):
         det.step(batch)
     det.load_state_dict(state)
-    assert det.statistic == stat and det.iteration == 3 and len(det.rule.statistics[0].bag) == 6
+    assert det.statistic == stat and det.iteration == 3 and len(det.rule.statistics[0].bag) == 12
     with pytest.raises(ValueError, match="copies=1"):
         NonStationarityDetector(actor, probe=probe)
     with pytest.raises(ValueError, match="SentinelProbe"):
@@ -174,7 +175,7 @@ def test_checkpoint_round_trip_and_refusals():
     with pytest.raises(ValueError, match="another module"):
         ConformalChangeDetector(_actor(1), probe)
     with pytest.raises(ValueError, match="copies"):
-        SentinelProbe(VectorPendulumEnv(num_envs=2, max_steps=50, seed=1), actor, horizon=5, copies=3)
+        SentinelProbe(VectorPendulumEnv(num_envs=2, max_steps=50, seed=1), actor, horizon=5, copies=0)
     with pytest.raises(ValueError, match="bets"):
         ConformalShiryaevRoberts(bets=(1.5,))
     single = SentinelProbe(VectorPendulumEnv(num_envs=4, max_steps=50, seed=1), actor, horizon=5)

@@ -65,7 +65,7 @@ from torchrl.collectors import Collector
 from torchrl.envs import RewardSum, TransformedEnv
 
 from torchrl_nsd import (
-    ClampedRamp, DriftTransform, EnvParameterDrift, NonStationarityDetector, Step, StreamingChangeDetector,
+    ClampedRamp, ConformalChangeDetector, DriftTransform, EnvParameterDrift, NonStationarityDetector, Step, StreamingChangeDetector,
     VectorPendulumEnv,
 )
 from torchrl_nsd.collectors import SentinelProbe
@@ -165,7 +165,7 @@ class Loop:
     A detector counts its own iterations from its first ``step``: ``offset`` is the loop's iteration
     at that step, added to every iteration the detector records."""
 
-    def __init__(self, seed, horizons, design, *, detectors=True, envs=N_ENVS, frames=FRAMES):
+    def __init__(self, seed, horizons, design, *, detectors=True, envs=N_ENVS, frames=FRAMES, conformal=()):
         torch.manual_seed(seed)
         self.design = design
         self.env, base, ramp = pendulum(envs, seed, ramp_onset=design.ramp_onset, episode_reward=True)
@@ -179,9 +179,9 @@ class Loop:
         self.returns: list[float] = []  # the learner's mean return of the episodes completed per iteration
         self.times: list[dict] = []  # per iteration: the loop's own time and each detector's
         if detectors:
-            self.attach(seed, horizons)
+            self.attach(seed, horizons, conformal)
 
-    def attach(self, seed, horizons):
+    def attach(self, seed, horizons, conformal=()):
         """The detectors, armed at the design's ACT (in the loop's iterations), probes seeded from ``seed``."""
         if self.detectors:
             raise RuntimeError("the detectors are already attached")
@@ -199,6 +199,14 @@ class Loop:
             self.ramps.append(pramp)
             probe = RecordingProbe(penv, actor, horizon=h)
             self.detectors[f"probe_H{h}"] = NonStationarityDetector(actor, probe=probe, **kw)
+        for h in conformal:  # betting: two staggered frozen copies, 8 envs each, re-taken every 40 iterations
+            penv, pbase, pramp = pendulum(PROBE_ENVS, seed + PROBE_SEED_OFFSET * (1 + h) + 7,
+                                          ramp_onset=self.design.ramp_onset)
+            self.bases.append(pbase)
+            self.ramps.append(pramp)
+            probe = RecordingProbe(penv, actor, horizon=h, copies=2)
+            self.detectors[f"betting_H{h}"] = ConformalChangeDetector(
+                actor, probe, activation=act, rearm_after=REARM, adaptation=NoAdaptation(), seed=seed)
         self.detectors["nsd_rl"] = NonStationarityDetector(actor, **kw)
         self.detectors["plain"] = NonStationarityDetector(actor, test="returns", **kw)
         for name, params in streaming_params().items():
@@ -247,8 +255,15 @@ class Loop:
     def record(self):
         out = {"returns": list(self.returns), "times": self.times, "rows": {}, "alarms": {}, "fed": {}, "probe": {}}
         o, act = self.offset, self.design.act
+        out["statistic"] = {}
         for name, det in self.detectors.items():
-            if isinstance(det, StreamingChangeDetector):
+            if isinstance(det, ConformalChangeDetector):
+                out["alarms"][name] = [a + o for a in det.detections]
+                out["fed"][name] = sum(r.role == "feed" and not r.skipped for r in det.schedule.history
+                                       if r.iteration + o >= act)
+                out["statistic"][name] = [(r.iteration + o, r.value) for r in det.schedule.history]
+                out["probe"][name] = list(det.probe.means)
+            elif isinstance(det, StreamingChangeDetector):
                 out["alarms"][name] = [a + o for a in det.detections]
                 out["fed"][name] = sum(r.value is not None for r in det.schedule.history if r.iteration + o >= act)
             else:
@@ -279,16 +294,16 @@ class Trunks:
         return self.loops[trunk_seed]
 
 
-def run_seed(seed, horizons, design, trunks=None):
+def run_seed(seed, horizons, design, trunks=None, conformal=()):
     """One run seed: its trunk continued (or, with T0 = 0, a fresh loop), the detectors attached, to
     the fork, then the four branches."""
     if design.trunk:
         loop = (trunks or Trunks(design)).get(design.trunk_seed(seed)).fork()
         torch.manual_seed(seed)
         loop.bases[0].set_seed(seed)  # the learner env's generator: this run's own
-        loop.attach(seed, horizons)
+        loop.attach(seed, horizons, conformal)
     else:
-        loop = Loop(seed, horizons, design)
+        loop = Loop(seed, horizons, design, conformal=conformal)
     while loop.iteration < design.fork:
         loop.step()
     trunk_rng = torch.get_rng_state()
@@ -388,8 +403,13 @@ def report(runs, seeds, design):
         print(f"{det:14} {len(h0):8d} {100 * len(tested) / len(h0):8.1f} {pct(p):>8} {100 * se:6.2f}")
     for det in ctrl[0]["alarms"]:
         fed = [c["fed"][det] for c in ctrl]
-        print(f"{det:14} values fed on {100 * sum(fed) / (S * (END - ACT)):.1f} % of the armed iterations "
-              f"(iterations that complete >= 2 episodes)")
+        what = ("the probe's returns, every armed iteration" if det in ctrl[0].get("statistic", {})
+                else "iterations that complete >= 2 episodes")
+        print(f"{det:14} values fed on {100 * sum(fed) / (S * (END - ACT)):.1f} % of the armed iterations ({what})")
+    for det in ctrl[0].get("statistic", {}):
+        logs = [v for c in ctrl for i, v in c["statistic"][det] if v is not None and i >= ACT]
+        print(f"{det:14} log10 of the lanes' statistic on the control runs: median {statistics.median(logs):.2f}, "
+              f"max {max(logs):.2f} (alarm at log10(2 x 16080) = {math.log10(2 * 16080):.2f})")
 
     print(f"\nthe changes' tests, drift branches: tests from the onset to onset + {2 * K_WINDOW - 1}, reject % of the tested")
     for branch, onset in ONSETS.items():
@@ -500,6 +520,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="0-19")
     ap.add_argument("--horizons", default="50", help="the probes' H, comma-separated (one probe detector each)")
+    ap.add_argument("--conformal", default="", help="betting detectors' probe H, comma-separated "
+                    "(ConformalChangeDetector, SentinelProbe(16 envs, copies=2)); default none")
     ap.add_argument("--save", default=None, help="write the recorded runs here (torch.save), after each seed")
     ap.add_argument("--load", default=None, help="report from --save files (comma-separated; their seeds pooled)")
     ap.add_argument("--curve", action="store_true", help="train the learner alone and print its learning curve")
@@ -531,10 +553,11 @@ def main():
             d = dict(designs.pop())
             design = Design(trunk=d["trunk_iterations"], epochs=d["epochs"])
         else:
-            horizons = [int(h) for h in args.horizons.split(",")]
+            horizons = [int(h) for h in args.horizons.split(",") if h]
+            conformal = [int(h) for h in args.conformal.split(",") if h]
             runs, trunks = {}, Trunks(design)
             for seed in parse_seeds(args.seeds):
-                runs[seed] = run_seed(seed, horizons, design, trunks)
+                runs[seed] = run_seed(seed, horizons, design, trunks, conformal)
                 print(f"seed {seed} done at {time.perf_counter() - t0:.0f} s", flush=True)
                 if args.save:
                     torch.save({"design": design.as_dict(), "runs": runs}, args.save)

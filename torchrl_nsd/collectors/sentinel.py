@@ -176,10 +176,11 @@ class SentinelProbe:
         env: a batched TorchRL env (``batch_size == [m]``, ``m >= 2``) of the learner's task.
         policy: the learner's actor; the frozen copy is ``copy.deepcopy(policy)``.
         horizon: steps per sentinel episode (the estimand's horizon H).
-        copies: frozen copies held at once, each acting on its own contiguous share of the ``m``
-            envs (:meth:`lane_rows`), each re-taken on its own (``refresh(lane=j)``): the staggered
-            lanes of :class:`~torchrl_nsd.hooks.ConformalChangeDetector`. NSD-RL's windowed test
-            needs one (the default).
+        copies: frozen copies held at once, each re-taken on its own (``refresh(lane=j)``): the
+            staggered lanes of :class:`~torchrl_nsd.hooks.ConformalChangeDetector`. Each copy rolls
+            out ``m`` episodes (one rollout of ``env`` per copy: ``copies · m · horizon`` steps), rows
+            :meth:`lane_rows` of the ``[copies · m, horizon]`` batch. NSD-RL's windowed test needs
+            one (the default).
         sentinel_key: where the rollout's per-step flag (all ``True``) is written.
 
     Examples:
@@ -214,54 +215,55 @@ class SentinelProbe:
         self.env = env
         self.policy = policy
         self.copies = check_positive_int("copies", copies)
-        if self.copies > batch[0]:
-            raise ValueError(f"copies={copies} frozen copies need at least as many envs, the env has {batch[0]}")
-        self.frozen = copy.deepcopy(policy).requires_grad_(False)
-        if self.copies > 1:  # one module routing each share of the envs to its copy
-            self.frozen = _LanePolicy([copy.deepcopy(self.frozen) for _ in range(self.copies)], batch[0])
+        lanes = [copy.deepcopy(policy).requires_grad_(False) for _ in range(self.copies)]
+        self.frozen = lanes[0] if self.copies == 1 else torch.nn.ModuleList(lanes)
         self.horizon = check_positive_int("horizon", horizon, minimum=2)
         self.sentinel_key = sentinel_key
         self.refreshes = 0  # how many times the copy was re-taken
-        self._tensor_rollout = None  # the library's whole-horizon rollout, where it supports env and policy
-        if TensorRolloutCollector.supports(env, self.frozen):
-            self._tensor_rollout = TensorRolloutCollector(
-                env, self.frozen, frames_per_batch=self.num_envs * self.horizon, reset_at_each_iter=True)
+        self._tensor_rollouts = None  # the library's whole-horizon rollouts (one per copy), where it supports env and policy
+        if TensorRolloutCollector.supports(env, lanes[0]):
+            self._tensor_rollouts = [TensorRolloutCollector(
+                env, lane, frames_per_batch=self.num_envs * self.horizon, reset_at_each_iter=True) for lane in lanes]
 
     @property
     def num_envs(self) -> int:
         return int(self.env.batch_size[0])
 
+    @property
+    def lanes(self) -> list:
+        """The frozen copies (one with ``copies=1``: :attr:`frozen`)."""
+        return [self.frozen] if self.copies == 1 else list(self.frozen)
+
     def lane_rows(self, lane: int) -> slice:
-        """The rows (envs) of the rollout that copy ``lane`` acts in."""
-        if self.copies == 1:
-            if lane != 0:
-                raise IndexError(f"lane {lane} of a probe with one copy")
-            return slice(0, self.num_envs)
-        return self.frozen.rows[lane]
+        """The rows of :meth:`rollout`'s batch that copy ``lane`` acted in."""
+        if not 0 <= lane < self.copies:
+            raise IndexError(f"lane {lane} of a probe with {self.copies} copies")
+        return slice(lane * self.num_envs, (lane + 1) * self.num_envs)
 
     @torch.no_grad()
     def refresh(self, iteration: int | None = None, *, lane: int | None = None) -> None:
         """Copy the live actor's weights into the frozen copy (with ``copies > 1``: into copy ``lane``, or all)."""
         state = self.policy.state_dict()
-        if self.copies == 1:
-            if lane not in (None, 0):
-                raise IndexError(f"lane {lane} of a probe with one copy")
-            self.frozen.load_state_dict(state)
-        else:
-            for j in range(self.copies) if lane is None else [lane]:
-                self.frozen.lanes[j].load_state_dict(state)
+        if lane is not None and not 0 <= lane < self.copies:
+            raise IndexError(f"lane {lane} of a probe with {self.copies} copies")
+        for j in range(self.copies) if lane is None else [lane]:
+            self.lanes[j].load_state_dict(state)
         self.refreshes += 1
 
     @torch.no_grad()
     def rollout(self) -> TensorDictBase:
-        """``m`` sentinel trajectories of ``horizon`` steps from the env's reset, as an ``[m, H]`` batch."""
-        if self._tensor_rollout is not None:
-            td = self._tensor_rollout.rollout()  # every env reset, then H steps as one tensor program
-        else:
-            td = self.env.rollout(self.horizon, self.frozen, auto_reset=True, break_when_any_done=False)
-        if tuple(td.batch_size) != (self.num_envs, self.horizon):
-            raise ValueError(f"the probe's rollout has batch_size {list(td.batch_size)}, expected "
-                             f"[{self.num_envs}, {self.horizon}]: give the probe an env with batch_size [m]")
+        """``m`` sentinel trajectories of ``horizon`` steps from the env's reset per copy, as a ``[copies · m, H]`` batch."""
+        parts = []
+        for j, lane in enumerate(self.lanes):
+            if self._tensor_rollouts is not None:
+                td = self._tensor_rollouts[j].rollout()  # every env reset, then H steps as one tensor program
+            else:
+                td = self.env.rollout(self.horizon, lane, auto_reset=True, break_when_any_done=False)
+            if tuple(td.batch_size) != (self.num_envs, self.horizon):
+                raise ValueError(f"the probe's rollout has batch_size {list(td.batch_size)}, expected "
+                                 f"[{self.num_envs}, {self.horizon}]: give the probe an env with batch_size [m]")
+            parts.append(td)
+        td = parts[0] if self.copies == 1 else torch.cat(parts, 0)
         td.set(self.sentinel_key, torch.ones(td.batch_size, dtype=torch.bool, device=td.device))
         return td
 
@@ -274,20 +276,3 @@ class SentinelProbe:
         self.frozen.load_state_dict(state["frozen"])
         self.refreshes = int(state["refreshes"])
 
-
-class _LanePolicy(TensorDictModuleBase):
-    """Frozen copies acting on contiguous shares of a batched env's rows (``lanes[j]`` on ``rows[j]``)."""
-
-    def __init__(self, lanes, num_envs: int) -> None:
-        super().__init__()
-        self.lanes = torch.nn.ModuleList(lanes)
-        bounds = torch.tensor_split(torch.arange(num_envs), len(lanes))
-        self.rows = [slice(int(b[0]), int(b[-1]) + 1) for b in bounds]
-        self.in_keys = list(lanes[0].in_keys)
-        self.out_keys = list(lanes[0].out_keys)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        parts = [lane(tensordict[rows].clone()) for lane, rows in zip(self.lanes, self.rows)]
-        merged = torch.cat([p.select(*self.out_keys) for p in parts], 0)
-        tensordict.update(merged)
-        return tensordict

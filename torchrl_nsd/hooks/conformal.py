@@ -2,8 +2,7 @@
 
 :class:`ConformalChangeDetector` watches the episodes of a
 :class:`~torchrl_nsd.collectors.SentinelProbe` with ``copies`` frozen copies of the actor (its
-lanes): at every armed iteration it rolls the probe out once, each copy on its own share of the
-probe's envs, and feeds each lane's returns to a Shiryaev–Roberts statistic over conformal p-values
+lanes): at every armed iteration it rolls the probe out, ``m`` episodes per copy, and feeds each lane's returns to a Shiryaev–Roberts statistic over conformal p-values
 (:mod:`torchrl_nsd.detection.conformal`). Copy ``j`` is re-taken from the learner every
 ``lifetime`` iterations, staggered by ``lifetime / copies``. Under H0 each lane's returns are i.i.d.
 (one frozen policy, a stationary env) whatever the learner does and whatever its collector layout,
@@ -59,7 +58,7 @@ class ConformalChangeDetector(_EpisodeHook):
         seed: the seed of the tie-breaking draws (lane ``j``: ``seed + j``).
 
     The learner's batch only gives the record's mean return (of its complete episodes, any
-    layout); the probe runs once per armed iteration (``m · horizon`` env steps).
+    layout); the probe runs once per armed iteration (``copies · m · horizon`` env steps).
 
     Examples:
         >>> import torch
@@ -72,7 +71,7 @@ class ConformalChangeDetector(_EpisodeHook):
         >>> env = VectorPendulumEnv(num_envs=4, max_steps=200, seed=0)
         >>> policy = make_mlp_policy(env)
         >>> drift = DriftTransform(Step(onset=30, magnitude=-5.0), in_keys=["reward"])
-        >>> probe_env = TransformedEnv(VectorPendulumEnv(num_envs=16, max_steps=200, seed=1), drift)
+        >>> probe_env = TransformedEnv(VectorPendulumEnv(num_envs=8, max_steps=200, seed=1), drift)
         >>> probe = SentinelProbe(probe_env, policy, horizon=20, copies=2)
         >>> det = ConformalChangeDetector(policy, probe, target_arl0=1000, lifetime=20, activation=5,
         ...                               optimizer=torch.optim.Adam(policy.parameters(), lr=1e-3))
@@ -82,7 +81,7 @@ class ConformalChangeDetector(_EpisodeHook):
         ...     log = det.step(batch)
         ...     drift.step_clock()
         >>> det.detections
-        [31]
+        [30]
         >>> det.coverage()["share"]
         1.0
     """
