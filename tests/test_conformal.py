@@ -181,3 +181,33 @@ def test_checkpoint_round_trip_and_refusals():
     single = SentinelProbe(VectorPendulumEnv(num_envs=4, max_steps=50, seed=1), actor, horizon=5)
     with pytest.raises(ValueError, match="lanes"):
         ConformalChangeDetector(actor, single).load_state_dict(state)
+
+
+def test_seed_engine_observer_takes_each_lanes_copy_at_its_restarts():
+    """Lane 0 re-starts at 1, 5, 9 and lane 1 at 1, 3, 7, 11 (lifetime 4, armed at 1): at the end each
+    lane acts with the learner's parameters of its last restart (recorded by an observer of the learner)."""
+    from torchrl_nsd import NSDConfig
+    from torchrl_nsd.engines import SeedBatchedRunner
+    from torchrl_nsd.experiments.benchmark import ConformalObserver, NoAdaptation
+
+    class Snapshots:
+        def __init__(self):
+            self.params = {}
+
+        def bind(self, runner):
+            pass
+
+        def on_iteration(self, runner, batch):
+            self.params[runner.iteration] = [copy.deepcopy(p.state_dict()) for p in runner.policies]
+
+    cfg = NSDConfig(iterations=13, num_envs=6, horizon=8, activation=1, window=2, threshold=10**6,
+                    num_resamples=20, progress_bar=False)
+    snaps, obs = Snapshots(), ConformalObserver(1000, num_sentinels=3, lanes=2, lifetime=4)
+    SeedBatchedRunner(cfg, seeds=[0, 1], observers=[NoAdaptation(), snaps, obs]).run()
+    for lane, last in ((0, 9), (1, 11)):
+        for j in range(2):
+            mine = obs.runners[lane].policies[j].state_dict()
+            assert all(torch.equal(mine[k], snaps.params[last][j][k]) for k in mine), (lane, j)
+            assert not all(torch.equal(mine[k], snaps.params[last - 1][j][k]) for k in mine)
+    assert [r.role for r in obs.schedules[0].history] == ["idle"] + ["feed"] * 12
+    assert len(obs.schedules[0].rule.statistics[1].bag) == 2 * 3  # iterations 11 and 12, 3 episodes each

@@ -13,7 +13,10 @@ each scenario's drift run and one no-drift control are forked from it (the same 
 the fork, so every scenario is scored on the same batches before it and against the same
 controls). With one
 scenario the numbers are those of a drift run and its control forked at i*, as before.
-``--streaming`` adds Page–Hinkley and ADWIN on the learner's mean return (the benchmark's
+``--betting`` adds ConformalChangeDetector's test (``benchmark.ConformalObserver``: two lanes of
+``--sentinels`` envs of their own, frozen copies re-taken every 40 iterations, staggered by 20, a
+guaranteed ARL0 of 2 arl0(K, α) = 16 080 iterations; the learner's envs are unchanged, so this costs
+2 × 10 env episodes per seed and iteration more). ``--streaming`` adds Page–Hinkley and ADWIN on the learner's mean return (the benchmark's
 StreamingObserver, calibrated by ``calibrate_streaming`` to the target ARL0 of 2 arl0(K, α)
 iterations, as ``torchrl-nsd benchmark`` does); ``--no-base`` skips the regret baseline.
 
@@ -52,10 +55,10 @@ import warnings
 
 import torch
 
-from torchrl_nsd.detection import ADWINDetector, PageHinkleyDetector, WindowedCUSUM, bootstrap_mean_test
+from torchrl_nsd.detection import ADWINDetector, arl0, PageHinkleyDetector, WindowedCUSUM, bootstrap_mean_test
 from torchrl_nsd.engines import SeedBatchedRunner
 from torchrl_nsd.experiments.benchmark import (
-    NoAdaptation, ReturnsTestObserver, SentinelObserver, StreamingObserver, benchmark_scenarios, calibrate_streaming,
+    ConformalObserver, NoAdaptation, ReturnsTestObserver, SentinelObserver, StreamingObserver, benchmark_scenarios, calibrate_streaming,
 )
 from torchrl_nsd.experiments.benchmark.metrics import simulate_cusum_false_alarms
 from torchrl_nsd.experiments.benchmark.observers import observer_schedules
@@ -91,7 +94,7 @@ def streaming_observers(scenario):
             for name, cls in (("page_hinkley", PageHinkleyDetector), ("adwin", ADWINDetector))]
 
 
-def run_branches(scenarios, cfgs, seeds, onset, sentinels, streaming=()):
+def run_branches(scenarios, cfgs, seeds, onset, sentinels, streaming=(), betting=False):
     """One trunk per seed to i*, then each scenario's drift run and the no-drift control forked there.
 
     Returns ``{branch: {detector: schedules or returns}}`` with the branches ``"control"`` and the
@@ -106,6 +109,9 @@ def run_branches(scenarios, cfgs, seeds, onset, sentinels, streaming=()):
             named[f"sentinel_{refresh[:3]}"] = SentinelObserver(num_sentinels=sentinels, refresh=refresh,
                                                                 threshold=NEVER)
         named.update({o.name: o for o in streaming})
+        if betting:  # two lanes of `sentinels` envs each, copies re-taken every 40 iterations, staggered by 20
+            named["betting"] = ConformalObserver(2 * arl0(K_ALARM, first.alpha), num_sentinels=sentinels, lanes=2,
+                                                 lifetime=4 * K_WINDOW)
         trunk = SeedBatchedRunner(first, seeds, observers=[NoAdaptation(), *named.values()])
     else:
         trunk = SeedBatchedRunner(dataclasses.replace(first, detector=False), seeds)
@@ -232,6 +238,8 @@ def main():
     ap.add_argument("--sentinels", type=int, default=10)
     ap.add_argument("--iterations", type=int, default=160)
     ap.add_argument("--streaming", action="store_true", help="Page–Hinkley and ADWIN on the learner's mean return")
+    ap.add_argument("--betting", action="store_true", help="ConformalChangeDetector's test (betting) on two lanes "
+                    "of --sentinels sentinel envs of its own (benchmark.ConformalObserver)")
     ap.add_argument("--no-base", action="store_true", help="skip the regret baseline (the learner alone)")
     ap.add_argument("--save", default=None, help="write the recorded tests and returns here (torch.save)")
     ap.add_argument("--load", default=None, help="report from --save files (comma-separated: their seeds pooled)")
@@ -257,7 +265,8 @@ def main():
         learners = [("sent", sent_cfgs, args.sentinels)] + ([] if args.no_base else [("base", cfgs, 0)])
         rows, stream, returns = {}, {}, {}  # (learner, det) -> {branch: per seed}
         for name, cf, ns in learners:
-            dets, returns[name] = run_branches(scenarios, cf, seeds, fork_at, ns, streaming if ns else ())
+            dets, returns[name] = run_branches(scenarios, cf, seeds, fork_at, ns, streaming if ns else (),
+                                               betting=args.betting and bool(ns))
             print(f"[{name}] done at {time.perf_counter() - t0:.0f} s", flush=True)
             if ns:
                 sent_returns = {k: dets["control"]["_" + k] for k in ("sentinel_arm", "sentinel_win")}
@@ -266,7 +275,7 @@ def main():
                     if det.startswith("_"):
                         rows.setdefault((name, det[1:] + "_pool"), {})[branch] = pooled_rows(
                             d, len(seeds), act, args.iterations, base_cfg.alpha, base_cfg.num_resamples)
-                    elif det in ("page_hinkley", "adwin"):
+                    elif det in ("page_hinkley", "adwin", "betting"):
                         stream.setdefault((name, det), {})[branch] = [list(s.detections) for s in d[: len(seeds)]]
                     else:
                         rows.setdefault((name, det), {})[branch] = test_rows(d)

@@ -28,11 +28,11 @@ from .observers import NoAdaptation, OracleReset, ReturnsTestObserver, Streaming
 from .report import COLUMNS, calibration_note, markdown_table, plot_delays, result_rows, write_csv, write_markdown
 from .run import DETECTORS, BenchmarkSpec, BenchmarkTask, calibrate_streaming, execute_task, run_tasks
 from .scenarios import ARMS, BenchmarkScenario, benchmark_scenarios
-from .sentinel import SentinelObserver
+from .sentinel import ConformalObserver, SentinelObserver
 
 __all__ = [
     "ARMS", "COLUMNS", "DETECTORS", "BenchmarkReport", "BenchmarkScenario", "BenchmarkSpec", "BenchmarkTask",
-    "NoAdaptation", "OracleReset", "ReturnsTestObserver", "SentinelObserver", "StreamingObserver", "benchmark_scenarios",
+    "ConformalObserver", "NoAdaptation", "OracleReset", "ReturnsTestObserver", "SentinelObserver", "StreamingObserver", "benchmark_scenarios",
     "calibrate_streaming", "compare_to_plain_test", "execute_task", "markdown_table", "run_benchmark",
     "score_alarms", "simulate_cusum_false_alarms",
 ]

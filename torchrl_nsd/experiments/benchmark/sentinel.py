@@ -49,10 +49,11 @@ import torch
 from ..._trajectories import episode_returns
 from ..._validation import check_choice
 from ...detection.change_tests import returns_change_test
+from ...detection.conformal import ConformalSchedule
 from ...detection.schedule import NSDSchedule
 from .observers import BOOTSTRAP_SEED_OFFSET, EnvParameterSchedule, batch_rows, observer_schedules
 
-__all__ = ["SENTINEL_SEED_OFFSET", "SentinelObserver"]
+__all__ = ["SENTINEL_SEED_OFFSET", "ConformalObserver", "SentinelObserver"]
 
 SENTINEL_SEED_OFFSET = 1 << 33
 """The sentinel runner of seed ``s`` is built with seed ``s + SENTINEL_SEED_OFFSET`` (its own
@@ -151,6 +152,81 @@ class SentinelObserver:
             results = {j: res[q] for q, j in enumerate(testing)}
         for j, (sched, rec) in enumerate(zip(self.schedules, records)):
             sched.end_iteration(rec, results.get(j))
+
+    def alarms(self) -> list[list[int]]:
+        """Per seed, the alarm iterations."""
+        return [list(s.detections) for s in self.schedules]
+
+
+class ConformalObserver:
+    """Betting on sentinel episodes in the seed engine: a :class:`~torchrl_nsd.detection.ConformalSchedule` per seed.
+
+    The seed-engine counterpart of :class:`~torchrl_nsd.hooks.ConformalChangeDetector` with a
+    ``SentinelProbe(copies=lanes)``: ``lanes`` sentinel runners of ``num_sentinels`` envs per seed
+    (lane ``l`` built with seeds ``s + SENTINEL_SEED_OFFSET + (l + 1) · 2³⁰``), lane ``l`` of seed
+    ``j`` acting with seed ``j``'s parameters copied at the lane's restarts (every ``lifetime``
+    iterations, staggered: :meth:`~torchrl_nsd.detection.ConformalRule.restarting`). At every
+    armed iteration each lane collects under the learner's drift and dynamics (as
+    :class:`SentinelObserver` does) and its returns are fed to the seed's schedule.
+
+    Args:
+        target_arl0: the guaranteed ARL0 in iterations (e.g. ``2 · arl0(K, α)``, the windowed
+            CUSUM's).
+        num_sentinels: episodes per lane, seed and iteration.
+        lanes, lifetime: the rule's.
+        name: the detector's name in the results.
+
+    Attributes:
+        schedules: one :class:`~torchrl_nsd.detection.ConformalSchedule` per seed (its
+            ``detections`` are the alarms).
+    """
+
+    def __init__(self, target_arl0: float, *, num_sentinels: int = 10, lanes: int = 2, lifetime: int = 40,
+                 name: str = "betting") -> None:
+        if int(num_sentinels) < 1:
+            raise ValueError(f"num_sentinels must be at least 1, got {num_sentinels!r}")
+        self.target_arl0, self.num_sentinels, self.lanes, self.lifetime = target_arl0, int(num_sentinels), lanes, lifetime
+        self.name = name
+        self.schedules: list[ConformalSchedule] = []
+        self.runners = []
+        self._runner = None
+
+    def bind(self, runner) -> None:
+        from ...engines import SeedBatchedRunner
+
+        cfg = runner.cfg
+        seeds = list(runner.seeds[: runner.num_seeds])
+        self.runners = [SeedBatchedRunner(dataclasses.replace(cfg, num_envs=self.num_sentinels),
+                                          [s + SENTINEL_SEED_OFFSET + (lane + 1) * (1 << 30) for s in seeds],
+                                          device=runner.device) for lane in range(self.lanes)]
+        self.schedules = [ConformalSchedule(self.target_arl0, lanes=self.lanes, lifetime=self.lifetime, seed=s,
+                                            activation=cfg.activation, rearm_after=cfg.rearm_after,
+                                            first_iteration=runner.iteration) for s in seeds]
+
+    def on_iteration(self, runner, batch) -> None:
+        learner = [float(episode_returns(batch_rows(batch, j)).mean()) for j in range(len(self.schedules))]
+        records = [s.begin_iteration(r) for s, r in zip(self.schedules, learner)]
+        feeding = [rec.role == "feed" for rec in records]
+        if not any(feeding):
+            for s, rec in zip(self.schedules, records):
+                s.end_iteration(rec)
+            return
+        for j, (sched, rec) in enumerate(zip(self.schedules, records)):
+            for lane in sched.rule.restarting(rec.iteration) if feeding[j] else ():
+                self.runners[lane].policies[j].load_state_dict(runner.policies[j].state_dict())
+        lane_returns = []
+        for sentinel in self.runners:
+            sentinel.iteration = runner.iteration  # the learner's drift clock and drift, its dynamics
+            for mine, theirs in zip(sentinel.drift, runner.drift):
+                mine.schedule = theirs.schedule
+            for obs in runner.observers:
+                if isinstance(obs, EnvParameterSchedule):
+                    obs.drift.set_clock(sentinel.base, runner.iteration)
+            sb = sentinel.collect()
+            lane_returns.append([episode_returns(batch_rows(sb, j), dtype=torch.float64)
+                                 for j in range(len(self.schedules))])
+        for j, (sched, rec) in enumerate(zip(self.schedules, records)):
+            sched.end_iteration(rec, [lane_returns[lane][j] for lane in range(self.lanes)] if feeding[j] else None)
 
     def alarms(self) -> list[list[int]]:
         """Per seed, the alarm iterations."""
