@@ -28,7 +28,10 @@ Detectors (``--configs``):
   :class:`~torchrl_nsd.collectors.SentinelProbe` of m = 16 gymnasium ``Pendulum-v1`` envs (a second
   ``SerialEnv``), horizon 50 / 200, on the tutorial's fixed 200-step layout;
 * ``probe_vec50`` / ``probe_vec200``: the same probe on :class:`~torchrl_nsd.envs.VectorPendulumEnv`
-  (gymnasium's Pendulum-v1 dynamics and reward, 16 pendulums stepped as one tensor op).
+  (gymnasium's Pendulum-v1 dynamics and reward, 16 pendulums stepped as one tensor op);
+* ``betting_vec50``: :class:`~torchrl_nsd.hooks.ConformalChangeDetector` on a
+  ``SentinelProbe(VectorPendulumEnv(16), copies=2, horizon=50)``: two rollouts of 16 x 50 steps per
+  iteration (the layout of ``docs/benchmark/ppo_probe.py --conformal 50``).
 
 Usage (a busy machine: one torch thread, ``nice``)::
 
@@ -47,14 +50,14 @@ import torch
 from torchrl.collectors import Collector
 from torchrl.envs import Compose, GymWrapper, SerialEnv, StepCounter, TransformedEnv
 
-from torchrl_nsd import ClampedRamp, DriftTransform, NonStationarityDetector, VectorPendulumEnv
+from torchrl_nsd import ClampedRamp, ConformalChangeDetector, DriftTransform, NonStationarityDetector, VectorPendulumEnv
 from torchrl_nsd.collectors import SentinelProbe
 from torchrl_nsd.experiments.ppo import PPOLearner, gym_pendulum
 
 torch.set_num_threads(1)
 
 N_ENVS, FRAMES = 16, 64  # tutorial 4's full-mode batch: 64 steps of each of 16 envs (PPOLearner: 40 Adam steps)
-CONFIGS = ("nsd_rl", "probe_gym50", "probe_gym200", "probe_vec50", "probe_vec200")
+CONFIGS = ("nsd_rl", "probe_gym50", "probe_gym200", "probe_vec50", "probe_vec200", "betting_vec50")
 
 
 class RandomHorizon(gym.Wrapper):
@@ -98,6 +101,14 @@ class Loop:
         if detect and config == "nsd_rl":
             self.detector = NonStationarityDetector(self.learner.actor, optimizer=self.learner.optimizers,
                                                     window=window, activation=0, seed=seed)
+        elif detect and config.startswith("betting_vec"):
+            probe_drift = _drift()
+            probe_env = TransformedEnv(VectorPendulumEnv(num_envs=16, max_steps=200, seed=seed + 1), probe_drift)
+            self.clocks.append(probe_drift)
+            probe = SentinelProbe(probe_env, self.learner.actor, horizon=int(config.removeprefix("betting_vec")),
+                                  copies=2)
+            self.detector = ConformalChangeDetector(self.learner.actor, probe, optimizer=self.learner.optimizers,
+                                                    activation=0, seed=seed)
         elif detect:
             horizon = int(config.removeprefix("probe_gym").removeprefix("probe_vec"))
             probe_drift = _drift()
@@ -129,7 +140,8 @@ class Loop:
                 det_cpu += time.process_time() - dc
                 record = self.detector.history[-1]
                 roles.append(record.role)
-                tested += record.pvalue is not None  # a test that ran (not skipped for too few episodes)
+                # a test that ran (not skipped for too few episodes); the betting detector feeds every armed iteration
+                tested += record.pvalue is not None or (record.role == "feed" and not record.skipped)
             self.learner.update(batch)
             for clock in self.clocks:
                 clock.step_clock()
