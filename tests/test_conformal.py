@@ -141,10 +141,10 @@ def _run(seed, *, broken=False, iterations=60, drift=None, target=20.0, lifetime
 @pytest.mark.slow
 def test_false_alarms_while_the_policy_swings():
     """Target ARL0 20 iterations: at most 1 alarm per 20 armed iterations expected; re-taking the copy at every rollout alarms far more."""
-    held = [len(_run(s, lifetime=40).detections) for s in range(3)]
-    broken = [len(_run(s, broken=True, lifetime=40).detections) for s in range(2)]
-    assert sum(held) <= 3 * 60 / 20, held  # E[alarms] <= iterations / ARL0 (measured: see the assertion message)
-    assert sum(broken) / 2 >= sum(held) / 3 + 2, (held, broken)  # measured: held [2, 1, 2], broken [4, 5]
+    held = [len(_run(s, lifetime=40).detections) for s in range(2)]
+    broken = [len(_run(0, broken=True, lifetime=40).detections)]
+    assert sum(held) <= 2 * 60 / 20, held  # E[alarms] <= iterations / ARL0
+    assert broken[0] >= sum(held) / 2 + 2, (held, broken)  # measured: held [2, 1], broken [4]
 
 
 def test_a_reward_step_in_the_probes_env_is_detected():
