@@ -170,7 +170,7 @@ class ConformalRule(DecisionRule):
 
     @property
     def threshold(self) -> float:
-        """The alarm level of the lanes' summed statistic: ``lanes · target_arl0``."""
+        """The alarm level of the lanes' summed statistic, ``lanes · target_arl0``."""
         return self.lanes * self.target_arl0
 
     def validate_activation(self, activation) -> None:

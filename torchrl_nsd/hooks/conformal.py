@@ -144,6 +144,7 @@ class ConformalChangeDetector(_EpisodeHook):
 
     @property
     def threshold(self) -> float:
+        """The alarm level of :attr:`statistic` (``copies · target_arl0``)."""
         return self.rule.threshold
 
     def coverage(self) -> dict:
