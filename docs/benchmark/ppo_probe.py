@@ -390,6 +390,10 @@ def report(runs, seeds, design):
               f"{statistics.fmean(m[:FORK - ACT]):.1f}; {FORK}-{END - 1}: {statistics.fmean(m[FORK - ACT:]):.1f}")
         for branch, onset in ONSETS.items():
             hb = [runs[s][branch]["probe"][name] for s in seeds]
+            if min(map(len, hb)) < onset - ACT + WITHIN:  # the betting detector rolls out only while armed
+                hb = [x for x in hb if len(x) >= onset - ACT + WITHIN]
+                if not hb:
+                    continue
             mb = [statistics.fmean(x[j] for x in hb) for j in range(onset - ACT, onset - ACT + WITHIN)]
             print(f"    {branch}: J_H in iterations {onset}-{onset + WITHIN - 1}: {statistics.fmean(mb):.1f}")
 
