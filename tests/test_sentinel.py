@@ -184,7 +184,7 @@ def test_probe_rolls_out_as_torchrls_collector_does_on_a_vector_env():
     actor = make_mlp_policy(VectorPendulumEnv(num_envs=6, seed=0))
     env, drift = _probe_env()
     probe = SentinelProbe(env, actor, horizon=30)
-    assert probe._tensor_rollout is not None
+    assert probe._tensor_rollouts is not None
     oracle_env, oracle_drift = _probe_env()
     oracle = Collector(oracle_env, probe.frozen, frames_per_batch=6 * 30, total_frames=-1, reset_at_each_iter=True,
                        auto_register_policy_transforms=False)
@@ -210,6 +210,6 @@ def test_probe_on_other_envs_uses_env_rollout():
     actor = make_mlp_policy(VectorPendulumEnv(num_envs=2, seed=0))
     env = gym_pendulum(2)  # gymnasium envs in a SerialEnv: not the tensor program's
     probe = SentinelProbe(env, actor, horizon=5)
-    assert probe._tensor_rollout is None
+    assert probe._tensor_rollouts is None
     assert probe.rollout().batch_size == torch.Size([2, 5])
     env.close()
