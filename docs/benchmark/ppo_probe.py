@@ -165,7 +165,8 @@ class Loop:
     A detector counts its own iterations from its first ``step``: ``offset`` is the loop's iteration
     at that step, added to every iteration the detector records."""
 
-    def __init__(self, seed, horizons, design, *, detectors=True, envs=N_ENVS, frames=FRAMES, conformal=()):
+    def __init__(self, seed, horizons, design, *, detectors=True, envs=N_ENVS, frames=FRAMES, conformal=(),
+                 conformal_envs=PROBE_ENVS):
         torch.manual_seed(seed)
         self.design = design
         self.env, base, ramp = pendulum(envs, seed, ramp_onset=design.ramp_onset, episode_reward=True)
@@ -179,9 +180,9 @@ class Loop:
         self.returns: list[float] = []  # the learner's mean return of the episodes completed per iteration
         self.times: list[dict] = []  # per iteration: the loop's own time and each detector's
         if detectors:
-            self.attach(seed, horizons, conformal)
+            self.attach(seed, horizons, conformal, conformal_envs)
 
-    def attach(self, seed, horizons, conformal=()):
+    def attach(self, seed, horizons, conformal=(), conformal_envs=PROBE_ENVS):
         """The detectors, armed at the design's ACT (in the loop's iterations), probes seeded from ``seed``."""
         if self.detectors:
             raise RuntimeError("the detectors are already attached")
@@ -199,8 +200,8 @@ class Loop:
             self.ramps.append(pramp)
             probe = RecordingProbe(penv, actor, horizon=h)
             self.detectors[f"probe_H{h}"] = NonStationarityDetector(actor, probe=probe, **kw)
-        for h in conformal:  # betting: two staggered frozen copies, 8 envs each, re-taken every 40 iterations
-            penv, pbase, pramp = pendulum(PROBE_ENVS, seed + PROBE_SEED_OFFSET * (1 + h) + 7,
+        for h in conformal:  # betting: two staggered frozen copies re-taken every 40 iterations, m envs each
+            penv, pbase, pramp = pendulum(conformal_envs, seed + PROBE_SEED_OFFSET * (1 + h) + 7,
                                           ramp_onset=self.design.ramp_onset)
             self.bases.append(pbase)
             self.ramps.append(pramp)
@@ -294,16 +295,16 @@ class Trunks:
         return self.loops[trunk_seed]
 
 
-def run_seed(seed, horizons, design, trunks=None, conformal=()):
+def run_seed(seed, horizons, design, trunks=None, conformal=(), conformal_envs=PROBE_ENVS):
     """One run seed: its trunk continued (or, with T0 = 0, a fresh loop), the detectors attached, to
     the fork, then the four branches."""
     if design.trunk:
         loop = (trunks or Trunks(design)).get(design.trunk_seed(seed)).fork()
         torch.manual_seed(seed)
         loop.bases[0].set_seed(seed)  # the learner env's generator: this run's own
-        loop.attach(seed, horizons, conformal)
+        loop.attach(seed, horizons, conformal, conformal_envs)
     else:
-        loop = Loop(seed, horizons, design, conformal=conformal)
+        loop = Loop(seed, horizons, design, conformal=conformal, conformal_envs=conformal_envs)
     while loop.iteration < design.fork:
         loop.step()
     trunk_rng = torch.get_rng_state()
@@ -526,6 +527,7 @@ def main():
     ap.add_argument("--horizons", default="50", help="the probes' H, comma-separated (one probe detector each)")
     ap.add_argument("--conformal", default="", help="betting detectors' probe H, comma-separated "
                     "(ConformalChangeDetector, SentinelProbe(16 envs, copies=2)); default none")
+    ap.add_argument("--conformal-envs", type=int, default=PROBE_ENVS, help="envs per copy of the betting probes")
     ap.add_argument("--save", default=None, help="write the recorded runs here (torch.save), after each seed")
     ap.add_argument("--load", default=None, help="report from --save files (comma-separated; their seeds pooled)")
     ap.add_argument("--curve", action="store_true", help="train the learner alone and print its learning curve")
@@ -561,7 +563,7 @@ def main():
             conformal = [int(h) for h in args.conformal.split(",") if h]
             runs, trunks = {}, Trunks(design)
             for seed in parse_seeds(args.seeds):
-                runs[seed] = run_seed(seed, horizons, design, trunks, conformal)
+                runs[seed] = run_seed(seed, horizons, design, trunks, conformal, args.conformal_envs)
                 print(f"seed {seed} done at {time.perf_counter() - t0:.0f} s", flush=True)
                 if args.save:
                     torch.save({"design": design.as_dict(), "runs": runs}, args.save)
