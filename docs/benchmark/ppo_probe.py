@@ -7,6 +7,7 @@ Usage (see docs/benchmark/ppo_probe.md for the measured numbers):
     PYTHONPATH=. python docs/benchmark/ppo_probe.py --curve --seeds 0 --iterations 400   # the learner alone
     PYTHONPATH=. python docs/benchmark/ppo_probe.py --layouts                  # tested % per layout
     ... --epochs 2 --trunk-iterations 0                                        # the page's first design
+    ... --horizons 50 --conformal 50,200 [--conformal-envs 16]  # betting detectors beside them (betting.md)
 
 The learner (:class:`~torchrl_nsd.experiments.ppo.PPOLearner`): TorchRL ClipPPOLoss + GAE,
 a TanhNormal actor and a value net, one Adam at 3e-4 throughout (no regime learning rate), ``--epochs``
