@@ -17,9 +17,11 @@ import torch
 from scipy import stats
 from torchrl.envs import TransformedEnv
 
-from torchrl_nsd import ConformalChangeDetector, DriftTransform, NonStationarityDetector, Step, VectorPendulumEnv, make_mlp_policy
+from torchrl_nsd import ConformalChangeDetector, DriftTransform, NonStationarityDetector, Step, VectorPendulumEnv
 from torchrl_nsd.collectors import SentinelProbe
 from torchrl_nsd.detection import ConformalRule, ConformalSchedule, ConformalShiryaevRoberts, conformal_pvalue
+
+from test_sentinel_probe import _actor, _swing_states  # the same learner and far-apart policies as the windowed probe's tests
 
 
 def _pvalues(stream, seed=0):
@@ -84,11 +86,6 @@ def test_a_shift_is_detected_and_h0_is_quiet():
     assert max(before) < 1000 and max(after) >= 16080
 
 
-def _actor(seed=0):
-    torch.manual_seed(seed)
-    return make_mlp_policy(VectorPendulumEnv(num_envs=2, max_steps=10, seed=0))
-
-
 def test_each_copy_acts_on_its_own_rows():
     actor = _actor()
     probe = SentinelProbe(VectorPendulumEnv(num_envs=3, max_steps=50, seed=1), actor, horizon=4, copies=2)
@@ -104,17 +101,6 @@ def test_each_copy_acts_on_its_own_rows():
     assert torch.allclose(td["loc"][:3], lane0(obs[:3].clone())["loc"])
     assert torch.allclose(td["loc"][3:], lane1(obs[3:].clone())["loc"])
     assert not torch.allclose(td["loc"][:3], lane1(obs[:3].clone())["loc"])
-
-
-def _swing_states():
-    states = []
-    for seed in (0, 1):
-        a = _actor(seed)
-        with torch.no_grad():
-            for p in a.parameters():
-                p.mul_(4.0)
-        states.append(copy.deepcopy(a.state_dict()))
-    return states
 
 
 def _run(seed, *, broken=False, iterations=60, drift=None, target=20.0, lifetime=10):

@@ -160,13 +160,7 @@ class ConformalChangeDetector(_EpisodeHook):
 
     def _lane_returns(self, td: TensorDictBase) -> list[torch.Tensor]:
         """Each lane's returns: per row, the first episode cut at the probe's horizon."""
-        reward = td.get(self.reward_key).reshape(td.batch_size[0], td.batch_size[1], -1).sum(-1).to(torch.float64)
-        done = td.get(self.done_key).reshape(td.batch_size[0], td.batch_size[1], -1).any(-1)
-        before = torch.cumsum(done.long(), 1) - done.long() == 0  # the steps up to the row's first done, included
-        returns = (reward * before).sum(1)
-        if not bool(torch.isfinite(returns).all()):
-            raise ValueError(f"{self._label} iteration {self.iteration}: the probe's returns are not finite "
-                             "(NaN or inf rewards?)")
+        returns = self._episode_returns(td).to(torch.float64)  # the library's per-row return, NaN/inf refused
         return [returns[self.probe.lane_rows(j)] for j in range(self.probe.copies)]
 
     def step(self, batch: TensorDictBase) -> dict:
